@@ -1,0 +1,101 @@
+"""Crash-safe file writing and pickle-free loading, shared by checkpoints, demos and policies.
+
+Needs numpy only, so the deployment package uses it too. Every final file is written as a
+temporary sibling, fsynced, and renamed over the final name; a reader therefore sees either the
+previous complete file or the new complete file, never a partial one.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import pathlib
+import tempfile
+import zipfile
+from collections.abc import Mapping
+
+import numpy as np
+
+TMP_SUFFIX = ".tmp"
+
+
+class FileFormatError(ValueError):
+  """A file that is missing, unreadable, or not what it claims to be. The message names it."""
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> pathlib.Path:
+  """Writes ``data`` to ``path`` through a fsynced temporary file and an atomic rename."""
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TMP_SUFFIX, dir=path.parent)
+  try:
+    with os.fdopen(fd, "wb") as f:
+      f.write(data)
+      f.flush()
+      os.fsync(f.fileno())
+    os.replace(tmp, path)
+  except BaseException:
+    try:
+      os.unlink(tmp)
+    except FileNotFoundError:
+      pass
+    raise
+  dir_fd = os.open(path.parent, os.O_RDONLY)
+  try:
+    os.fsync(dir_fd)
+  finally:
+    os.close(dir_fd)
+  return path
+
+
+def atomic_save_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> pathlib.Path:
+  """Saves ``arrays`` as an uncompressed ``.npz`` atomically; object arrays are refused."""
+  for k, v in arrays.items():
+    if np.asarray(v).dtype == object:
+      raise TypeError(f"array {k!r} has dtype object; only numeric and string arrays are saved")
+  buf = io.BytesIO()
+  np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+  return atomic_write_bytes(path, buf.getvalue())
+
+
+def atomic_write_json(path: str | os.PathLike, obj) -> pathlib.Path:
+  """Writes ``obj`` as indented JSON atomically."""
+  return atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def load_npz(path: str | os.PathLike, what: str = "file") -> dict[str, np.ndarray]:
+  """Loads every array of an ``.npz`` with ``allow_pickle=False``.
+
+  Raises FileFormatError naming the file for a missing path, a directory, a truncated or
+  non-zip file, and any object (pickled) array, which numpy refuses to load without pickle.
+  """
+  path = pathlib.Path(path)
+  if not path.exists():
+    raise FileFormatError(f"{what} {path}: no such file")
+  if path.is_dir():
+    raise FileFormatError(f"{what} {path}: is a directory, expected a .npz file")
+  if path.stat().st_size == 0:
+    raise FileFormatError(f"{what} {path}: file is empty")
+  try:
+    with np.load(path, allow_pickle=False) as z:
+      return {k: z[k] for k in z.files}
+  except ValueError as e:  # numpy: "Object arrays cannot be loaded when allow_pickle=False"
+    raise FileFormatError(f"{what} {path}: refused ({e}); files are loaded without pickle") from e
+  except (zipfile.BadZipFile, OSError, EOFError, KeyError) as e:
+    raise FileFormatError(f"{what} {path}: not a readable .npz ({type(e).__name__}: {e})") from e
+
+
+def json_to_array(obj) -> np.ndarray:
+  """Encodes a JSON-serialisable object as a uint8 array (metadata inside an .npz)."""
+  return np.frombuffer(json.dumps(obj, sort_keys=True).encode(), dtype=np.uint8).copy()
+
+
+def array_to_json(arr: np.ndarray, what: str = "metadata"):
+  """Decodes ``json_to_array``; raises FileFormatError on anything else."""
+  if arr.dtype != np.uint8 or arr.ndim != 1:
+    raise FileFormatError(f"{what}: expected a 1-D uint8 JSON array, got {arr.dtype} {arr.shape}")
+  try:
+    return json.loads(arr.tobytes().decode())
+  except (UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise FileFormatError(f"{what}: not valid JSON ({e})") from e
