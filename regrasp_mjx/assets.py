@@ -34,55 +34,55 @@ class ObjectSpec:
 
 
 OBJECTS: dict[str, ObjectSpec] = {
-    o.name: o
-    for o in (
-        ObjectSpec("cuboid", 156.0, 0.3, 180.0, "training cuboid 180x40x30 mm"),
-        ObjectSpec("cylinder", 150.0, 0.3, 200.0, "sweep cylinder r15 x 200 mm (capsule proxy)"),
-        ObjectSpec("hammer", 255.0, 0.3, 270.0, "hammer: handle 270x24x17 mm + steel head"),
-        ObjectSpec("cuboid_real", 161.3, 0.3, 320.0, "Table 1 cuboid 320x40x20 mm"),
-        ObjectSpec("cylinder_real", 125.7, 0.3, 300.0, "Table 1 cylinder r11 x 300 mm (capsule)"),
-    )
+  o.name: o
+  for o in (
+    ObjectSpec("cuboid", 156.0, 0.3, 180.0, "training cuboid 180x40x30 mm"),
+    ObjectSpec("cylinder", 150.0, 0.3, 200.0, "sweep cylinder r15 x 200 mm (capsule proxy)"),
+    ObjectSpec("hammer", 255.0, 0.3, 270.0, "hammer: handle 270x24x17 mm + steel head"),
+    ObjectSpec("cuboid_real", 161.3, 0.3, 320.0, "Table 1 cuboid 320x40x20 mm"),
+    ObjectSpec("cylinder_real", 125.7, 0.3, 300.0, "Table 1 cylinder r11 x 300 mm (capsule)"),
+  )
 }
 
 # MJX's JAX backend collision table (mujoco/mjx/_src/collision_driver.py). Pairs not listed
 # raise in mjx.put_model or, worse, would be skipped; we check before MJX sees the model.
 _MJX_PAIRS = {
-    frozenset(p) if len(set(p)) > 1 else frozenset(p)
-    for p in [
-        ("plane", "sphere"),
-        ("plane", "capsule"),
-        ("plane", "box"),
-        ("plane", "ellipsoid"),
-        ("plane", "cylinder"),
-        ("plane", "mesh"),
-        ("sphere", "sphere"),
-        ("sphere", "capsule"),
-        ("sphere", "box"),
-        ("sphere", "cylinder"),
-        ("sphere", "mesh"),
-        ("sphere", "ellipsoid"),
-        ("capsule", "capsule"),
-        ("capsule", "box"),
-        ("capsule", "mesh"),
-        ("capsule", "ellipsoid"),
-        ("capsule", "cylinder"),
-        ("box", "box"),
-        ("box", "mesh"),
-        ("mesh", "mesh"),
-        ("ellipsoid", "ellipsoid"),
-        ("ellipsoid", "cylinder"),
-        ("cylinder", "cylinder"),
-        ("hfield", "sphere"),
-        ("hfield", "capsule"),
-        ("hfield", "box"),
-        ("hfield", "mesh"),
-    ]
+  frozenset(p)
+  for p in [
+    ("plane", "sphere"),
+    ("plane", "capsule"),
+    ("plane", "box"),
+    ("plane", "ellipsoid"),
+    ("plane", "cylinder"),
+    ("plane", "mesh"),
+    ("sphere", "sphere"),
+    ("sphere", "capsule"),
+    ("sphere", "box"),
+    ("sphere", "cylinder"),
+    ("sphere", "mesh"),
+    ("sphere", "ellipsoid"),
+    ("capsule", "capsule"),
+    ("capsule", "box"),
+    ("capsule", "mesh"),
+    ("capsule", "ellipsoid"),
+    ("capsule", "cylinder"),
+    ("box", "box"),
+    ("box", "mesh"),
+    ("mesh", "mesh"),
+    ("ellipsoid", "ellipsoid"),
+    ("ellipsoid", "cylinder"),
+    ("cylinder", "cylinder"),
+    ("hfield", "sphere"),
+    ("hfield", "capsule"),
+    ("hfield", "box"),
+    ("hfield", "mesh"),
+  ]
 }
 
 _GEOM_TYPE_NAMES = {
-    int(getattr(mujoco.mjtGeom, n)): n[len("mjGEOM_") :].lower()
-    for n in dir(mujoco.mjtGeom)
-    if n.startswith("mjGEOM_")
+  int(getattr(mujoco.mjtGeom, n)): n[len("mjGEOM_") :].lower()
+  for n in dir(mujoco.mjtGeom)
+  if n.startswith("mjGEOM_")
 }
 
 
@@ -102,7 +102,7 @@ def check_object(name: str) -> ObjectSpec:
   return OBJECTS[name]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def model_xml(name: str) -> str:
   """The full MJCF text of the hand holding object ``name``."""
   check_object(name)
@@ -130,7 +130,7 @@ def colliding_pairs(m: mujoco.MjModel) -> list[tuple[int, int]]:
       if b1 == b2:
         continue
       compatible = (m.geom_contype[g1] & m.geom_conaffinity[g2]) or (
-          m.geom_contype[g2] & m.geom_conaffinity[g1]
+        m.geom_contype[g2] & m.geom_conaffinity[g1]
       )
       if not compatible:
         continue
@@ -138,12 +138,12 @@ def colliding_pairs(m: mujoco.MjModel) -> list[tuple[int, int]]:
       if root1 == root2:
         continue
       if filter_parent and (
-          m.body_weldid[m.body_parentid[root1]] == root2
-          or m.body_weldid[m.body_parentid[root2]] == root1
+        m.body_weldid[m.body_parentid[root1]] == root2
+        or m.body_weldid[m.body_parentid[root2]] == root1
       ):
         continue
       pairs.append((g1, g2))
-  pairs.extend(zip(m.pair_geom1.tolist(), m.pair_geom2.tolist()))
+  pairs.extend(zip(m.pair_geom1.tolist(), m.pair_geom2.tolist(), strict=True))
   return pairs
 
 
@@ -156,6 +156,6 @@ def check_mjx_collisions(m: mujoco.MjModel) -> None:
       n1 = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g1) or f"geom {g1}"
       n2 = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g2) or f"geom {g2}"
       raise AssetError(
-          f"MJX has no {t1}-{t2} collision: geoms {n1!r} and {n2!r} would not touch; "
-          "use a supported proxy (a capsule for a cylinder against a box)"
+        f"MJX has no {t1}-{t2} collision: geoms {n1!r} and {n2!r} would not touch; "
+        "use a supported proxy (a capsule for a cylinder against a box)"
       )

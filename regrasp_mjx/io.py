@@ -31,6 +31,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> pathlib.Path:
   fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TMP_SUFFIX, dir=path.parent)
   try:
     with os.fdopen(fd, "wb") as f:
+      os.fchmod(f.fileno(), 0o644)
       f.write(data)
       f.flush()
       os.fsync(f.fileno())

@@ -1,0 +1,68 @@
+"""A continuous-action face of the environment for Brax's PPO, the peer baseline.
+
+Brax 0.14's PPO has only Gaussian (tanh-squashed) action heads. The adapter takes one scalar in
+[-1, 1] and maps it onto the paper's three actions: below -1/3 is action 2 (-0.01 rad), above
++1/3 is action 1 (+0.01 rad), in between holds. ``brax.training.agents.ppo.train`` then trains the
+task unchanged. Brax 0.14's ``ppo.train`` calls ``jax.device_put_replicated``, which jax 0.10
+removed (google/brax#671); ``install_device_put_replicated`` puts back the replacement the jax
+changelog documents (``jax.device_put`` with a ``NamedSharding`` over the devices).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State, Wrapper
+
+from regrasp_mjx.config import EnvConfig
+from regrasp_mjx.env import RegraspEnv
+
+
+def continuous_to_discrete(a: jax.Array) -> jax.Array:
+  """Maps a scalar in [-1, 1] (shape [..., 1]) onto {0: hold, 1: +step, 2: -step}."""
+  x = a[..., 0]
+  return jnp.where(x > 1.0 / 3.0, 1, jnp.where(x < -1.0 / 3.0, 2, 0)).astype(jnp.int32)
+
+
+class ContinuousActionWrapper(Wrapper):
+  """One continuous action in [-1, 1] in place of the three discrete ones."""
+
+  @property
+  def action_size(self) -> int:
+    return 1
+
+  def step(self, state: State, action: jax.Array) -> State:
+    return self.env.step(state, continuous_to_discrete(action))
+
+
+def make_brax_env(cfg: EnvConfig | None = None) -> Env:
+  """The environment for ``brax.training.agents.ppo.train``.
+
+  Brax's own EpisodeWrapper enforces the time limit (pass ``episode_length``), so the inner
+  environment's truncation is pushed out of the way.
+  """
+  cfg = cfg or EnvConfig()
+  import dataclasses
+
+  inner = RegraspEnv(dataclasses.replace(cfg, episode_steps=2**30))
+  return ContinuousActionWrapper(inner)
+
+
+def install_device_put_replicated() -> None:
+  """Restores ``jax.device_put_replicated`` (removed in jax 0.10) for Brax 0.14's trainers."""
+  if hasattr(jax, "device_put_replicated"):
+    return
+
+  def device_put_replicated(x, devices):
+    devices = list(devices)
+    mesh = jax.sharding.Mesh(np.array(devices), ("replica",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("replica"))
+
+    def put(a):
+      a = jnp.asarray(a)
+      return jax.device_put(jnp.broadcast_to(a[None], (len(devices), *a.shape)), sharding)
+
+    return jax.tree.map(put, x)
+
+  jax.device_put_replicated = device_put_replicated

@@ -1,0 +1,103 @@
+"""Command-line flags generated from the typed configs: every field is a documented flag.
+
+``--<section>.<field>`` (for example ``--ppo.learning-rate 3e-4``) for each field of the env,
+net, ppo, gail and bc sections and of TrainConfig itself; the help text is the docstring written
+under the field in ``config.py``. Only flags given on the command line override the preset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import functools
+import inspect
+import types
+import typing
+
+from regrasp_mjx import config as config_lib
+
+SECTIONS = {
+  "env": config_lib.EnvConfig,
+  "net": config_lib.NetConfig,
+  "ppo": config_lib.PPOConfig,
+  "gail": config_lib.GAILConfig,
+  "bc": config_lib.BCConfig,
+}
+
+
+@functools.cache
+def field_docs(cls) -> dict[str, str]:
+  """The docstrings written under each field of a dataclass (parsed from its source)."""
+  tree = ast.parse(inspect.getsource(cls))
+  body = tree.body[0].body
+  docs = {}
+  for a, b in zip(body, body[1:], strict=False):
+    if (
+      isinstance(a, ast.AnnAssign)
+      and isinstance(a.target, ast.Name)
+      and isinstance(b, ast.Expr)
+      and isinstance(b.value, ast.Constant)
+      and isinstance(b.value.value, str)
+    ):
+      docs[a.target.id] = " ".join(b.value.value.split())
+  return docs
+
+
+def _kind(tp):
+  """(argparse kwargs) for a field type."""
+  origin = typing.get_origin(tp)
+  args = typing.get_args(tp)
+  if origin in (typing.Union, types.UnionType):
+    inner = [a for a in args if a is not type(None)][0]
+    return _kind(inner)
+  if tp is bool:
+    return {"action": argparse.BooleanOptionalAction}
+  if origin is tuple:
+    elem = args[0]
+    n = "+" if (len(args) == 2 and args[1] is Ellipsis) else len(args)
+    return {"type": elem, "nargs": n}
+  return {"type": tp}
+
+
+def add_config_flags(p: argparse.ArgumentParser, skip: set[str] = frozenset()) -> None:
+  hints_top = typing.get_type_hints(config_lib.TrainConfig)
+  g = p.add_argument_group("training (TrainConfig)")
+  for f in dataclasses.fields(config_lib.TrainConfig):
+    if f.name in SECTIONS or f.name in skip:
+      continue
+    g.add_argument(
+      f"--{f.name.replace('_', '-')}",
+      dest=f"top.{f.name}",
+      default=None,
+      help=field_docs(config_lib.TrainConfig).get(f.name, ""),
+      **_kind(hints_top[f.name]),
+    )
+  for sec, cls in SECTIONS.items():
+    g = p.add_argument_group(f"{sec} ({cls.__name__})")
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+      g.add_argument(
+        f"--{sec}.{f.name.replace('_', '-')}",
+        dest=f"{sec}.{f.name}",
+        default=None,
+        help=field_docs(cls).get(f.name, ""),
+        **_kind(hints[f.name]),
+      )
+
+
+def overrides(args: argparse.Namespace) -> dict[str, dict]:
+  """Flags that were given, grouped by section ('top' for TrainConfig's own fields)."""
+  out: dict[str, dict] = {}
+  for k, v in vars(args).items():
+    if v is None or "." not in k:
+      continue
+    sec, name = k.split(".", 1)
+    out.setdefault(sec, {})[name] = tuple(v) if isinstance(v, list) else v
+  return out
+
+
+def apply(cfg: config_lib.TrainConfig, ov: dict[str, dict]) -> config_lib.TrainConfig:
+  """A copy of cfg with the given overrides (validated by each dataclass)."""
+  subs = {sec: dataclasses.replace(getattr(cfg, sec), **ov[sec]) for sec in SECTIONS if sec in ov}
+  return dataclasses.replace(cfg, **subs, **ov.get("top", {}))

@@ -1,0 +1,412 @@
+"""Typed, frozen configuration of the environment (the paper's MDP and the options beyond it).
+
+Pure Python (no jax), so the MuJoCo C twin and the deployment code read the same settings.
+Trainer configs live beside their trainers; every config is written as JSON next to what it made.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+from regrasp_mjx import assets
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class EnvConfig:
+  """The sliding re-grasp task. Defaults are the paper's MDP on the training cuboid."""
+
+  object: str = "cuboid"
+  """Object asset: cuboid, cylinder, hammer, cuboid_real or cylinder_real."""
+  ctrl_dt: float = 0.02
+  """Control period in s (the paper does not state it; 50 Hz is a camera-rate loop)."""
+  sim_dt: float = 0.002
+  """Physics timestep in s; ctrl_dt / sim_dt substeps per control step."""
+  episode_steps: int = 150
+  """Control steps before an episode is truncated (3 s at 50 Hz; the scripted expert needs at
+  most about 90 even at friction 0.5 with the settle phase)."""
+  wrist_step_rad: float = 0.01
+  """Wrist-target increment of actions 1 (+) and 2 (-), the paper's 0.01 rad."""
+  wrist_limit_rad: float = 0.88
+  """The wrist target is clipped to +-wrist_limit_rad (the paper's simulation limit)."""
+  goal_min_mm: float = 30.0
+  """Goals are drawn uniformly from [-goal_max, -goal_min] U [goal_min, goal_max] mm."""
+  goal_max_mm: float = 50.0
+  """See goal_min_mm."""
+  grip_radius_mm: float = 10.0
+  """The hand grips when |O_p - G_p| <= grip_radius_mm (the paper's done condition)."""
+  drop_distance_mm: float = 200.0
+  """Gamma (dropped) is set when |O_p - G_p| > drop_distance_mm."""
+  drop_penalty: float = 10000.0
+  """lambda: the reward is -(1 - Gamma)|O_p - G_p| - lambda Gamma, distances in mm."""
+  friction_range: tuple[float, float] | None = None
+  """Uniform range of the object-palm friction coefficient; None: the object's nominal 0.3."""
+  mass_range_g: tuple[float, float] | None = None
+  """Uniform range of the object's mass in g (inertia scales with it); None: nominal mass."""
+  success_after_grip: bool = False
+  """False (paper): an episode ends with success when the grip is commanded. True: the fingers
+  close, the object settles for settle_steps, and success means it is still within the grip
+  radius, which exposes overshoot during the grip."""
+  settle_steps: int = 25
+  """Control steps simulated after the grip command when success_after_grip (0.5 s)."""
+  grip_close_s: float = 0.15
+  """Time for the finger target to travel from open to closed once the grip starts."""
+  grip_latency_s: float = 0.0
+  """Delay between the grip command and the finger starting to close."""
+  obs_noise_mm: float = 0.0
+  """Std of Gaussian noise on the observed object position (a camera estimate)."""
+  obs_noise_rad: float = 0.0
+  """Std of Gaussian noise on the observed wrist angle."""
+  obs_delay_steps: int = 0
+  """Observations are this many control steps old (camera and link latency)."""
+  obs_velocities: bool = False
+  """Append object velocity (mm/s) and wrist velocity (rad/s) to the paper's 4 observations."""
+  solver_iterations: int = 10
+  """Newton solver iterations (MJX)."""
+  ls_iterations: int = 10
+  """Newton line-search iterations (MJX; the MuJoCo C twin uses c_ls_iterations)."""
+  c_ls_iterations: int = 50
+  """Line-search iterations of the MuJoCo C twin, which is unstable below about 30."""
+
+  def __post_init__(self):
+    assets.check_object(self.object)
+    ratio = self.ctrl_dt / self.sim_dt
+    if self.sim_dt <= 0 or self.ctrl_dt <= 0 or abs(ratio - round(ratio)) > 1e-6:
+      raise ValueError(
+        f"ctrl_dt {self.ctrl_dt} must be a positive multiple of sim_dt {self.sim_dt}"
+      )
+    if self.episode_steps < 1:
+      raise ValueError(f"episode_steps must be >= 1, got {self.episode_steps}")
+    if not 0 <= self.goal_min_mm <= self.goal_max_mm:
+      raise ValueError(
+        f"need 0 <= goal_min_mm <= goal_max_mm, got {self.goal_min_mm}, {self.goal_max_mm}"
+      )
+    if not 0 < self.wrist_limit_rad <= 0.88:
+      raise ValueError(f"wrist_limit_rad must be in (0, 0.88], got {self.wrist_limit_rad}")
+    if self.friction_range is not None:
+      lo, hi = self.friction_range
+      if not 0 < lo <= hi <= 2:
+        raise ValueError(f"friction_range must satisfy 0 < lo <= hi <= 2, got {lo}, {hi}")
+    if self.mass_range_g is not None:
+      lo, hi = self.mass_range_g
+      if not 0 < lo <= hi <= 5000:
+        raise ValueError(f"mass_range_g must satisfy 0 < lo <= hi <= 5000 g, got {lo}, {hi}")
+    for name in ("settle_steps", "obs_delay_steps", "solver_iterations", "ls_iterations"):
+      if getattr(self, name) < 0:
+        raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+    for name in ("grip_close_s", "grip_latency_s", "obs_noise_mm", "obs_noise_rad"):
+      v = getattr(self, name)
+      if not (v >= 0 and math.isfinite(v)):
+        raise ValueError(f"{name} must be a finite number >= 0, got {v}")
+
+  @property
+  def n_substeps(self) -> int:
+    """Physics steps per control step."""
+    return int(round(self.ctrl_dt / self.sim_dt))
+
+  @property
+  def obs_size(self) -> int:
+    """Length of the observation vector."""
+    return 6 if self.obs_velocities else 4
+
+  @property
+  def obs_names(self) -> tuple[str, ...]:
+    """Observation layout with units; the paper's [W_p, O_p, G_p, R_p] first."""
+    names = ("wrist_angle_rad", "object_pos_mm", "goal_pos_mm", "distance_mm")
+    if self.obs_velocities:
+      names += ("object_vel_mm_s", "wrist_vel_rad_s")
+    return names
+
+  @property
+  def friction_bounds(self) -> tuple[float, float]:
+    """The friction range in force, the nominal value when none is set."""
+    mu = assets.OBJECTS[self.object].friction
+    return self.friction_range or (mu, mu)
+
+  @property
+  def mass_bounds_g(self) -> tuple[float, float]:
+    """The mass range in force, the nominal mass when none is set."""
+    m = assets.OBJECTS[self.object].mass_g
+    return self.mass_range_g or (m, m)
+
+  def to_dict(self) -> dict[str, Any]:
+    return dataclasses.asdict(self)
+
+  @classmethod
+  def from_dict(cls, d: dict[str, Any]) -> EnvConfig:
+    """Inverse of to_dict; unknown keys raise ValueError naming them."""
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - fields
+    if unknown:
+      raise ValueError(f"unknown EnvConfig fields: {sorted(unknown)}")
+    d = dict(d)
+    for k in ("friction_range", "mass_range_g"):
+      if d.get(k) is not None:
+        d[k] = tuple(d[k])
+    return cls(**d)
+
+
+ACTIONS = ("hold", "+0.01 rad", "-0.01 rad")
+"""The paper's discrete actions; 1 raises the palm's +y end, so the object slides towards -y."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class NetConfig:
+  """Network sizes (the paper's Table 2: three-layer MLPs, 128-128 hidden, ReLU)."""
+
+  policy_hidden: tuple[int, ...] = (128, 128)
+  """Hidden layers of the categorical policy."""
+  value_hidden: tuple[int, ...] = (128, 128)
+  """Hidden layers of the value network."""
+  disc_hidden: tuple[int, ...] = (128, 128)
+  """Hidden layers of the GAIL discriminator on (observation, one-hot action)."""
+  obs_clip: float = 10.0
+  """Normalized observations are clipped to +-obs_clip (0: no clipping)."""
+
+  def __post_init__(self):
+    for name in ("policy_hidden", "value_hidden", "disc_hidden"):
+      sizes = getattr(self, name)
+      if not sizes or any(int(h) < 1 for h in sizes):
+        raise ValueError(f"{name} must be a non-empty list of positive sizes, got {sizes}")
+    if self.obs_clip < 0:
+      raise ValueError(f"obs_clip must be >= 0, got {self.obs_clip}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class PPOConfig:
+  """PPO: clipped surrogate, GAE, value loss, entropy bonus (also GAIL's generator)."""
+
+  learning_rate: float = 3e-4
+  """Adam step size of the policy and value networks."""
+  discount: float = 0.95
+  """gamma (the paper's Table 3: 0.95)."""
+  gae_lambda: float = 0.95
+  """GAE lambda."""
+  clip_eps: float = 0.2
+  """Surrogate clipping epsilon."""
+  entropy_cost: float = 0.003
+  """Weight of the entropy bonus."""
+  value_cost: float = 0.5
+  """Weight of the value loss."""
+  num_minibatches: int = 4
+  """Minibatches per epoch over a rollout batch."""
+  update_epochs: int = 4
+  """Passes over each rollout batch."""
+  max_grad_norm: float = 0.5
+  """Global gradient-norm clip."""
+  reward_scale: float = 0.01
+  """Scale of the environment reward (mm of distance; -10000 for a drop) before learning."""
+  normalize_advantage: bool = True
+  """Normalize advantages per minibatch."""
+
+  def __post_init__(self):
+    if not 0 < self.discount < 1 or not 0 <= self.gae_lambda <= 1:
+      raise ValueError(
+        f"need 0 < discount < 1 and 0 <= gae_lambda <= 1, got {self.discount}, {self.gae_lambda}"
+      )
+    for name in ("learning_rate", "clip_eps", "max_grad_norm", "reward_scale"):
+      if not getattr(self, name) > 0:
+        raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+    for name in ("num_minibatches", "update_epochs"):
+      if getattr(self, name) < 1:
+        raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class GAILConfig:
+  """GAIL: a discriminator D(s, a) = P(expert | s, a), its own Adam, inside the jitted update."""
+
+  learning_rate: float = 3e-4
+  """Adam step size of the discriminator."""
+  disc_updates: int = 2
+  """Discriminator steps per PPO update."""
+  env_reward_weight: float = 1.0
+  """Weight of the (scaled) environment reward mixed into -log(1 - D); it anchors the policy
+  to the task once D can no longer tell it from the expert (0: pure GAIL)."""
+  grad_penalty: float = 1.0
+  """Weight of a zero-centred gradient penalty on expert inputs (0: off)."""
+  absorbing: bool = True
+  """Treat terminations as entering an absorbing state that the discriminator also judges (DAC),
+  removing the survival bias of the positive reward -log(1 - D)."""
+
+  def __post_init__(self):
+    if self.learning_rate <= 0 or self.disc_updates < 1:
+      raise ValueError(
+        f"need learning_rate > 0 and disc_updates >= 1, got {self.learning_rate}, {self.disc_updates}"
+      )
+    if self.env_reward_weight < 0 or self.grad_penalty < 0:
+      raise ValueError("env_reward_weight and grad_penalty must be >= 0")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class BCConfig:
+  """Behaviour cloning: cross-entropy of the policy on the demonstrations."""
+
+  learning_rate: float = 1e-3
+  """Adam step size."""
+  batch_size: int = 64
+  """Demonstration pairs per SGD step (sampled with replacement)."""
+  steps_per_epoch: int = 200
+  """SGD steps per jitted epoch."""
+
+  def __post_init__(self):
+    if self.learning_rate <= 0 or self.batch_size < 1 or self.steps_per_epoch < 1:
+      raise ValueError("BC learning_rate, batch_size and steps_per_epoch must be positive")
+
+
+ALGOS = ("gail", "ppo", "bc")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+  """One training run. Presets: ``TrainConfig.cpu()`` (default), ``.gpu()``, ``.paper()``."""
+
+  algo: str = "gail"
+  """gail, ppo or bc."""
+  preset: str = "cpu"
+  """The preset this config started from (recorded, not used)."""
+  env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+  net: NetConfig = dataclasses.field(default_factory=NetConfig)
+  ppo: PPOConfig = dataclasses.field(default_factory=PPOConfig)
+  gail: GAILConfig = dataclasses.field(default_factory=GAILConfig)
+  bc: BCConfig = dataclasses.field(default_factory=BCConfig)
+  num_envs: int = 64
+  """Environments stepped in parallel (per seed), sharded over local devices."""
+  unroll_length: int = 32
+  """Control steps per rollout before each update."""
+  updates_per_epoch: int = 8
+  """PPO updates in one jitted epoch."""
+  epochs: int = 50
+  """Upper bound on epochs; training also stops at max_episodes or target_success."""
+  max_episodes: int = 0
+  """Stop once this many training episodes completed (0: no limit; the paper used 500)."""
+  target_success: float = 0.0
+  """Stop once evaluation success reaches this (0: never stop early)."""
+  eval_envs: int = 100
+  """Random-goal trials per evaluation."""
+  eval_every: int = 1
+  """Evaluate every this many epochs."""
+  seed: int = 0
+  """Base PRNG seed."""
+  seeds: int = 1
+  """Seeds trained at once (vmapped in one program)."""
+  demos: str = ""
+  """Demonstrations file for GAIL and BC ('' = the shipped six cuboid demonstrations)."""
+
+  def __post_init__(self):
+    if self.algo not in ALGOS:
+      raise ValueError(f"unknown algo {self.algo!r}; expected one of {', '.join(ALGOS)}")
+    for name in (
+      "num_envs",
+      "unroll_length",
+      "updates_per_epoch",
+      "epochs",
+      "eval_envs",
+      "eval_every",
+      "seeds",
+    ):
+      if getattr(self, name) < 1:
+        raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+    if self.max_episodes < 0 or not 0 <= self.target_success <= 1:
+      raise ValueError(
+        f"need max_episodes >= 0 and 0 <= target_success <= 1, got {self.max_episodes}, {self.target_success}"
+      )
+    if self.batch_size % self.ppo.num_minibatches:
+      raise ValueError(
+        f"num_envs x unroll_length = {self.num_envs} x {self.unroll_length} = {self.batch_size}"
+        f" is not divisible by ppo.num_minibatches = {self.ppo.num_minibatches}"
+      )
+
+  @property
+  def batch_size(self) -> int:
+    """Transitions per update (per seed)."""
+    return self.num_envs * self.unroll_length
+
+  @property
+  def env_steps_per_epoch(self) -> int:
+    """Environment steps per epoch (per seed); 0 for BC, which does not act while learning."""
+    return 0 if self.algo == "bc" else self.batch_size * self.updates_per_epoch
+
+  @classmethod
+  def cpu(cls, **kw) -> TrainConfig:
+    """Small batches that finish on a 2-core laptop CPU (the default)."""
+    base = dict(
+      preset="cpu",
+      num_envs=64,
+      unroll_length=32,
+      updates_per_epoch=8,
+      epochs=20,
+      target_success=0.0,
+      eval_envs=100,
+    )
+    return cls(**{**base, **kw})
+
+  @classmethod
+  def gpu(cls, **kw) -> TrainConfig:
+    """Thousands of environments, tuned for wall-clock time to success on one GPU."""
+    env = kw.pop("env", EnvConfig(friction_range=(0.1, 0.5), mass_range_g=(100.0, 200.0)))
+    base = dict(
+      preset="gpu",
+      env=env,
+      num_envs=4096,
+      unroll_length=32,
+      updates_per_epoch=4,
+      epochs=30,
+      eval_envs=1000,
+      ppo=PPOConfig(num_minibatches=8, update_epochs=2),
+    )
+    return cls(**{**base, **kw})
+
+  @classmethod
+  def paper(cls, **kw) -> TrainConfig:
+    """The paper's Table 3: lr 0.001, discount 0.95, minibatch 64, 500 episodes, six demos."""
+    base = dict(
+      preset="paper",
+      num_envs=1,
+      unroll_length=64,
+      updates_per_epoch=10,
+      epochs=1000,
+      max_episodes=500,
+      eval_envs=50,
+      ppo=PPOConfig(learning_rate=1e-3, discount=0.95, num_minibatches=1),
+      bc=BCConfig(learning_rate=1e-3, batch_size=64, steps_per_epoch=100),
+    )
+    return cls(**{**base, **kw})
+
+  def to_dict(self) -> dict[str, Any]:
+    return dataclasses.asdict(self)
+
+  @classmethod
+  def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+    """Inverse of to_dict (checks unknown keys)."""
+    d = dict(d)
+    subs = {
+      "env": EnvConfig,
+      "net": NetConfig,
+      "ppo": PPOConfig,
+      "gail": GAILConfig,
+      "bc": BCConfig,
+    }
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - fields
+    if unknown:
+      raise ValueError(f"unknown TrainConfig fields: {sorted(unknown)}")
+    for k, sub in subs.items():
+      if k in d:
+        if sub is EnvConfig:
+          d[k] = EnvConfig.from_dict(d[k])
+        else:
+          sd = dict(d[k])
+          sub_fields = {f.name for f in dataclasses.fields(sub)}
+          bad = set(sd) - sub_fields
+          if bad:
+            raise ValueError(f"unknown {k} fields: {sorted(bad)}")
+          for kk, vv in sd.items():
+            if isinstance(vv, list):
+              sd[kk] = tuple(vv)
+          d[k] = sub(**sd)
+    return cls(**d)
+
+
+PRESETS = {"cpu": TrainConfig.cpu, "gpu": TrainConfig.gpu, "paper": TrainConfig.paper}

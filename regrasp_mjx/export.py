@@ -1,0 +1,94 @@
+"""Export a trained policy to numpy: ``python -m regrasp_mjx.export RUN_OR_CHECKPOINT --out policy.npz``.
+
+Writes the policy's weights, the observation normalizer and a metadata record (observation
+layout and units, actions, control period, training config, source version) into one file that
+``regrasp_mjx.deploy.policy.load_policy`` reads with numpy alone (format: that module's
+docstring). ONNX export is not provided: the numpy file is the deployment format.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+import numpy as np
+
+from regrasp_mjx.config import TrainConfig
+from regrasp_mjx.deploy import policy as np_policy
+
+OBS_UNITS = {
+  "wrist_angle_rad": "rad",
+  "object_pos_mm": "mm",
+  "goal_pos_mm": "mm",
+  "distance_mm": "mm",
+  "object_vel_mm_s": "mm/s",
+  "wrist_vel_rad_s": "rad/s",
+}
+
+
+def policy_layers(policy_params) -> list[tuple[np.ndarray, np.ndarray]]:
+  """Flax MLP params -> [(w, b), ...] in layer order (hidden_0, hidden_1, ..., out)."""
+  p = policy_params["params"]
+  names = sorted((k for k in p if k.startswith("hidden_")), key=lambda k: int(k.split("_")[1]))
+  return [(np.asarray(p[k]["kernel"]), np.asarray(p[k]["bias"])) for k in [*names, "out"]]
+
+
+def export_policy(
+  path, cfg: TrainConfig, policy_params, normalizer, seed_index: int = 0, extra: dict | None = None
+) -> pathlib.Path:
+  """Writes one seed's policy (params without the seed axis) as a numpy policy file."""
+  obs_names = list(cfg.env.obs_names)
+  meta = {
+    "obs_names": obs_names,
+    "obs_units": [OBS_UNITS[n] for n in obs_names],
+    "actions": ["hold", f"+{cfg.env.wrist_step_rad} rad", f"-{cfg.env.wrist_step_rad} rad"],
+    "ctrl_dt_s": cfg.env.ctrl_dt,
+    "wrist_step_rad": cfg.env.wrist_step_rad,
+    "algo": cfg.algo,
+    "config": cfg.to_dict(),
+    "seed": cfg.seed + seed_index,
+    **(extra or {}),
+  }
+  return np_policy.save_policy(
+    path,
+    policy_layers(policy_params),
+    np.asarray(normalizer.mean),
+    np.asarray(normalizer.std),
+    cfg.net.obs_clip,
+    meta,
+  )
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(
+    prog="python -m regrasp_mjx.export", description=__doc__.split("\n")[0]
+  )
+  p.add_argument("source", type=pathlib.Path, help="a run folder or a checkpoint file")
+  p.add_argument("--out", type=pathlib.Path, required=True, help="output policy .npz")
+  p.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds (default 0)")
+  args = p.parse_args(argv)
+  try:
+    from regrasp_mjx import run
+
+    cfg, ts, ckpt = run.load_run_state(args.source)
+    if not 0 <= args.seed_index < cfg.seeds:
+      raise ValueError(
+        f"--seed-index {args.seed_index} out of range: the run has {cfg.seeds} seeds"
+      )
+    import jax
+
+    one = jax.tree.map(lambda x: x[args.seed_index], ts)
+    export_policy(
+      args.out, cfg, one.policy_params, one.normalizer, args.seed_index, {"checkpoint": str(ckpt)}
+    )
+    print(f"wrote {args.out} from {ckpt}")
+    return 0
+  except (ValueError, OSError, json.JSONDecodeError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,191 @@
+"""The paper's MDP as array arithmetic shared by the MJX environment and the MuJoCo C twin.
+
+Every function takes the array module ``xp`` (``jax.numpy`` or ``numpy``) so that both
+simulators compute actions, rewards, terminations, observations and the domain-randomized
+model parameters through one code path. Nothing here imports jax.
+
+Symbols of the paper: W_p wrist angle (rad), O_p object position along the rail (mm), G_p goal
+position (mm), R_p = |O_p - G_p| (the paper's text defines R_p as "the absolute distance between
+W_p and C_p", which mixes an angle and a position; we read it as the object's distance to the
+goal, the only distance its reward and done condition use), Gamma dropped.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from regrasp_mjx.config import EnvConfig
+
+# Action 0 holds, 1 adds +wrist_step, 2 adds -wrist_step to the wrist target (the paper's A).
+ACTION_SIGNS = np.array([0.0, 1.0, -1.0], dtype=np.float32)
+# Finger servo targets (slide joint qpos, m): open leaves a 9 mm gap above the tallest object;
+# closed lies below the palm so that the 8 N force limit, not a position, sets the clamp.
+FINGER_OPEN = 0.0
+FINGER_CLOSED = -0.05
+
+
+class ModelIds(NamedTuple):
+  """Indices into the MuJoCo model, looked up by name once."""
+
+  wrist_qpos: int
+  wrist_dof: int
+  object_y_qpos: int
+  object_y_dof: int
+  object_z_qpos: int
+  object_dofs: tuple[int, ...]
+  object_body: int
+  object_geoms: tuple[int, ...]
+  ancestor_bodies: tuple[int, ...]
+  wrist_act: int
+  finger_act: int
+
+
+def model_ids(m) -> ModelIds:
+  """Looks up the named joints, bodies, geoms and actuators of a loaded model."""
+  obj = m.body("object").id
+  ancestors, b = [], int(m.body_parentid[obj])
+  while b > 0:
+    ancestors.append(b)
+    b = int(m.body_parentid[b])
+  oy, oz = m.joint("object_y"), m.joint("object_z")
+  return ModelIds(
+    wrist_qpos=int(m.jnt_qposadr[m.joint("wrist").id]),
+    wrist_dof=int(m.jnt_dofadr[m.joint("wrist").id]),
+    object_y_qpos=int(m.jnt_qposadr[oy.id]),
+    object_y_dof=int(m.jnt_dofadr[oy.id]),
+    object_z_qpos=int(m.jnt_qposadr[oz.id]),
+    object_dofs=(int(m.jnt_dofadr[oy.id]), int(m.jnt_dofadr[oz.id])),
+    object_body=int(obj),
+    object_geoms=tuple(int(g) for g in np.flatnonzero(m.geom_bodyid == obj)),
+    ancestor_bodies=tuple(ancestors),
+    wrist_act=int(m.actuator("wrist").id),
+    finger_act=int(m.actuator("finger").id),
+  )
+
+
+def apply_action(wrist_target, action, cfg: EnvConfig, xp: Any = np):
+  """New wrist target: the paper's 0.01 rad steps, clipped to +-wrist_limit_rad."""
+  step = xp.asarray(ACTION_SIGNS)[action] * cfg.wrist_step_rad
+  return xp.clip(wrist_target + step, -cfg.wrist_limit_rad, cfg.wrist_limit_rad)
+
+
+def finger_target(gripped, grip_steps, cfg: EnvConfig, xp: Any = np):
+  """Finger servo target: open until the grip, then a ramp to closed after the latency."""
+  t = grip_steps * cfg.ctrl_dt - cfg.grip_latency_s
+  frac = xp.clip(t / max(cfg.grip_close_s, 1e-9), 0.0, 1.0)
+  frac = xp.where(gripped, frac, 0.0)
+  return FINGER_OPEN + frac * (FINGER_CLOSED - FINGER_OPEN)
+
+
+def sample_goal(u_side, u_mag, cfg: EnvConfig, xp: Any = np):
+  """Goal G_p in mm from two uniforms in [0, 1): a side, then a magnitude in [min, max]."""
+  side = xp.where(u_side < 0.5, -1.0, 1.0)
+  return side * (cfg.goal_min_mm + u_mag * (cfg.goal_max_mm - cfg.goal_min_mm))
+
+
+class Outcome(NamedTuple):
+  """What one control step decided; arrays of matching shape."""
+
+  distance_mm: Any
+  dropped: Any
+  grip_now: Any
+  gripped: Any
+  grip_steps: Any
+  reward: Any
+  terminal: Any
+  truncated: Any
+  success: Any
+
+
+def outcome(obj_mm, goal_mm, gripped, grip_steps, step, cfg: EnvConfig, xp: Any = np) -> Outcome:
+  """Reward, grip and termination after a control step.
+
+  ``step`` counts control steps taken in the episode including this one, ``gripped`` and
+  ``grip_steps`` are the values before it. Reward = -(1 - Gamma)|O_p - G_p| - lambda Gamma.
+  """
+  distance = xp.abs(obj_mm - goal_mm)
+  dropped = distance > cfg.drop_distance_mm
+  reached = distance <= cfg.grip_radius_mm
+  grip_now = reached & ~gripped & ~dropped
+  grip_steps = xp.where(gripped, grip_steps + 1, 0)
+  now_gripped = gripped | grip_now
+  fdrop = dropped.astype(distance.dtype) if hasattr(dropped, "astype") else float(dropped)
+  reward = -(1.0 - fdrop) * distance - cfg.drop_penalty * fdrop
+  if cfg.success_after_grip:
+    settled = gripped & (grip_steps >= cfg.settle_steps)
+    terminal = dropped | settled
+    success = settled & reached & ~dropped
+  else:
+    terminal = dropped | grip_now
+    success = grip_now
+  truncated = (step >= cfg.episode_steps) & ~terminal
+  return Outcome(
+    distance, dropped, grip_now, now_gripped, grip_steps, reward, terminal, truncated, success
+  )
+
+
+def observation(wrist_rad, obj_mm, goal_mm, obj_vel_mm_s, wrist_vel, cfg: EnvConfig, xp: Any = np):
+  """The observation [W_p, O_p, G_p, R_p] (+ velocities when cfg.obs_velocities)."""
+  parts = [wrist_rad, obj_mm, goal_mm, xp.abs(obj_mm - goal_mm)]
+  if cfg.obs_velocities:
+    parts += [obj_vel_mm_s, wrist_vel]
+  return xp.stack([xp.asarray(p, dtype=xp.float32) for p in parts], axis=-1)
+
+
+class PhysicsParams(NamedTuple):
+  """The model fields that domain randomization changes."""
+
+  geom_friction: Any
+  body_mass: Any
+  body_inertia: Any
+  body_subtreemass: Any
+  body_invweight0: Any
+  dof_invweight0: Any
+
+
+def base_params(m) -> PhysicsParams:
+  """The nominal values of the randomized fields, from a MuJoCo or MJX model."""
+  return PhysicsParams(*(np.array(getattr(m, f), dtype=np.float32) for f in PhysicsParams._fields))
+
+
+def randomize(base: PhysicsParams, ids: ModelIds, friction, mass_g, xp: Any = np):
+  """Model fields for one object friction and mass.
+
+  Friction is set on the object's geoms: MuJoCo takes the larger coefficient of a contact's two
+  geoms, and the palm's is 0, so the object's value is the object-palm Coulomb coefficient (the
+  fingertips' 1.0 still grips). Mass scales the inertia with it, so the centre of mass and the
+  radii of gyration stay and the physics stays consistent; the inverse weights that scale
+  contact softness and the ancestors' subtree masses follow.
+  """
+  obj, geoms = ids.object_body, np.array(ids.object_geoms)
+  m0 = base.body_mass[obj]
+  scale = mass_g / 1000.0 / m0
+  friction_arr = xp.asarray(base.geom_friction)
+  body_mass = xp.asarray(base.body_mass)
+  if xp is np:
+    friction_arr = friction_arr.copy()
+    friction_arr[geoms, 0] = friction
+    body_mass = body_mass.copy()
+    body_mass[obj] = m0 * scale
+    inertia = base.body_inertia.copy()
+    inertia[obj] = base.body_inertia[obj] * scale
+    subtree = base.body_subtreemass.copy()
+    subtree[[obj, *ids.ancestor_bodies]] += m0 * scale - m0
+    invw = base.body_invweight0.copy()
+    invw[obj] = base.body_invweight0[obj] / scale
+    dof_invw = base.dof_invweight0.copy()
+    dof_invw[list(ids.object_dofs)] = base.dof_invweight0[list(ids.object_dofs)] / scale
+  else:
+    friction_arr = friction_arr.at[geoms, 0].set(friction)
+    body_mass = body_mass.at[obj].set(m0 * scale)
+    inertia = xp.asarray(base.body_inertia).at[obj].multiply(scale)
+    subtree = (
+      xp.asarray(base.body_subtreemass)
+      .at[np.array([obj, *ids.ancestor_bodies])]
+      .add(m0 * scale - m0)
+    )
+    invw = xp.asarray(base.body_invweight0).at[obj].divide(scale)
+    dof_invw = xp.asarray(base.dof_invweight0).at[np.array(ids.object_dofs)].divide(scale)
+  return PhysicsParams(friction_arr, body_mass, inertia, subtree, invw, dof_invw)

@@ -1,0 +1,298 @@
+"""The thin host loop around the compiled epochs: logging, evaluation, checkpoints, export.
+
+A run folder holds ``config.json``, ``metrics.csv`` (one row per epoch and seed), TensorBoard
+event files (``tb/``, where tensorboardX is installed), ``curves.png`` (success rate and return
+against environment steps and wall-clock time, as the paper's Fig. 6 a-c), ``checkpoints/`` and
+the final numpy policies ``policy.npz`` (seed 0) and ``policy_seed<i>.npz``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import pathlib
+import sys
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from regrasp_mjx import checkpoint, io, training
+from regrasp_mjx.config import TrainConfig
+
+CSV_FIELDS = (
+  "epoch",
+  "seed",
+  "env_steps",
+  "episodes",
+  "wall_s",
+  "train_s",
+  "train/success_rate",
+  "eval/success",
+  "eval/drop",
+  "eval/final_error_mm",
+  "train/nonfinite",
+  "disc/d_expert",
+  "disc/d_policy",
+  "disc/loss",
+  "ppo/loss",
+  "ppo/entropy",
+  "ppo/approx_kl",
+  "reward/env",
+  "reward/gail",
+  "bc/loss",
+)
+# Quantities whose non-finite value stops the run (a diverged update).
+GUARDED = ("ppo/loss", "ppo/grad_norm", "disc/loss", "disc/grad_norm", "bc/loss", "bc/grad_norm")
+
+
+class TrainingError(RuntimeError):
+  """Training cannot go on (non-finite loss or gradient); the message names step and quantity."""
+
+
+@dataclasses.dataclass
+class RunResult:
+  run_dir: pathlib.Path
+  eval_success: list[float]
+  epochs: int
+  env_steps: float
+  compile_s: float
+  train_s: float
+  wall_s: float
+  time_to_target_s: float | None
+  steps_to_target: float | None
+
+
+def compile_fns(trainer: training.Trainer, template):
+  """AOT-compiles init, epoch (donating its state) and evaluate; returns them and compile time."""
+  t0 = time.perf_counter()
+  init = jax.jit(jax.vmap(trainer.init)).lower(training.seed_keys(trainer.cfg)).compile()
+  epoch = jax.jit(jax.vmap(trainer.epoch), donate_argnums=0).lower(template).compile()
+  keys = jax.ShapeDtypeStruct((trainer.cfg.seeds, 2), np.uint32)
+  evaluate = jax.jit(jax.vmap(trainer.evaluate)).lower(template, keys).compile()
+  return init, epoch, evaluate, time.perf_counter() - t0
+
+
+def load_run_state(source: str | pathlib.Path):
+  """(cfg, state, checkpoint path) from a run folder (newest valid checkpoint) or a file."""
+  source = pathlib.Path(source)
+  if not source.exists():
+    raise ValueError(f"{source}: no such run folder or checkpoint")
+  run_dir = source if source.is_dir() else source.parent.parent
+  cfg_path = run_dir / "config.json"
+  if not cfg_path.is_file():
+    raise ValueError(f"{run_dir}: no config.json; not a regrasp_mjx run folder")
+  try:
+    cfg = TrainConfig.from_dict(json.loads(cfg_path.read_text()))
+  except (json.JSONDecodeError, TypeError) as e:
+    raise ValueError(f"{cfg_path}: not a valid run config ({e})") from e
+  trainer = training.make_trainer(cfg)
+  template = jax.eval_shape(jax.vmap(trainer.init), training.seed_keys(cfg))
+  if source.is_dir():
+    found = checkpoint.load_latest(run_dir / "checkpoints", template)
+    if found is None:
+      raise ValueError(f"{run_dir}: no valid checkpoint in {run_dir / 'checkpoints'}")
+    ts, _, path = found
+  else:
+    ts, _ = checkpoint.load(source, template)
+    path = source
+  return cfg, ts, path
+
+
+def _scalar_rows(epoch: int, metrics: dict[str, np.ndarray], seeds: int, extra: dict) -> list[dict]:
+  rows = []
+  for s in range(seeds):
+    row = {"epoch": epoch, "seed": s, **extra}
+    for k in CSV_FIELDS:
+      if k in metrics:
+        row[k] = float(np.asarray(metrics[k])[s])
+    rows.append(row)
+  return rows
+
+
+def _plot(run_dir: pathlib.Path, rows: list[dict]) -> None:
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  seeds = sorted({r["seed"] for r in rows})
+  fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+  for s in seeds:
+    rs = [r for r in rows if r["seed"] == s]
+    steps = [r["env_steps"] for r in rs]
+    wall = [r["wall_s"] for r in rs]
+    ev = [r.get("eval/success", math.nan) for r in rs]
+    tr = [r.get("train/success_rate", math.nan) for r in rs]
+    ret = [r.get("reward/env", math.nan) for r in rs]
+    axes[0].plot(steps, ev, "o-", label=f"eval, seed {s}")
+    axes[0].plot(steps, tr, "--", alpha=0.6, label=f"train, seed {s}")
+    axes[1].plot(wall, ev, "o-", label=f"seed {s}")
+    axes[2].plot(steps, ret, label=f"seed {s}")
+  axes[0].set(xlabel="environment steps", ylabel="success rate", ylim=(-0.02, 1.02))
+  axes[1].set(
+    xlabel="wall-clock s (training, after compilation)", ylabel="eval success", ylim=(-0.02, 1.02)
+  )
+  axes[2].set(xlabel="environment steps", ylabel="mean env reward per step")
+  axes[0].legend(fontsize=7)
+  fig.suptitle(run_dir.name)
+  fig.tight_layout()
+  tmp = run_dir / ".curves.png.tmp"
+  fig.savefig(tmp, dpi=110, format="png")
+  plt.close(fig)
+  tmp.replace(run_dir / "curves.png")
+
+
+def train(
+  cfg: TrainConfig,
+  out_dir: str | pathlib.Path,
+  resume: bool = False,
+  progress: bool = True,
+  log=print,
+) -> RunResult:
+  """Trains ``cfg`` into ``out_dir`` (resuming its newest valid checkpoint when ``resume``)."""
+  wall0 = time.perf_counter()
+  run_dir = pathlib.Path(out_dir)
+  ckpt_dir = run_dir / "checkpoints"
+  trainer = training.make_trainer(cfg)  # validates the demonstrations before any compilation
+  template = jax.eval_shape(jax.vmap(trainer.init), training.seed_keys(cfg))
+  run_dir.mkdir(parents=True, exist_ok=True)
+  io.atomic_write_json(run_dir / "config.json", cfg.to_dict())
+  init, epoch_fn, evaluate, compile_s = compile_fns(trainer, template)
+  log(
+    f"compiled in {compile_s:.1f} s ({jax.devices()[0].device_kind}, {len(jax.devices())} device(s))"
+  )
+
+  start_epoch, rows, train_s = 0, [], 0.0
+  found = (
+    checkpoint.load_latest(ckpt_dir, template, warn=lambda m: log(f"warning: {m}"))
+    if resume
+    else None
+  )
+  if found is not None:
+    ts, record, path = found
+    start_epoch, train_s = int(record["epoch"]), float(record.get("train_s", 0.0))
+    rows = [r for r in record.get("rows", []) if r["epoch"] <= start_epoch]
+    log(f"resumed from {path} at epoch {start_epoch}")
+  else:
+    if resume:
+      log(f"no valid checkpoint in {ckpt_dir}; starting from scratch")
+    ts = init(training.seed_keys(cfg))
+  ts = training.shard_batch(ts)
+
+  tb = None
+  try:
+    from tensorboardX import SummaryWriter
+
+    tb = SummaryWriter(str(run_dir / "tb"))
+  except ImportError:
+    pass
+
+  bar = None
+  if progress:
+    from tqdm import tqdm
+
+    bar = tqdm(
+      total=cfg.epochs,
+      initial=start_epoch,
+      desc=f"{cfg.algo} {cfg.env.object}",
+      unit="epoch",
+      file=sys.stderr,
+      dynamic_ncols=True,
+    )
+  eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
+  last_eval = [math.nan] * cfg.seeds
+  time_to_target = steps_to_target = None
+  epoch = start_epoch
+  try:
+    for epoch in range(start_epoch, cfg.epochs):
+      t0 = time.perf_counter()
+      ts, m = epoch_fn(ts)
+      m = jax.device_get(m)
+      train_s += time.perf_counter() - t0
+      for k in GUARDED:
+        if k in m and not np.isfinite(m[k]).all():
+          raise TrainingError(
+            f"non-finite {k} at epoch {epoch} (update {int(np.asarray(ts.updates).max())}); "
+            f"the last good checkpoint is kept in {ckpt_dir}"
+          )
+      if (epoch + 1) % cfg.eval_every == 0 or epoch + 1 == cfg.epochs:
+        em = jax.device_get(evaluate(ts, jax.random.split(eval_key, cfg.seeds)))
+        m.update(em)
+        last_eval = [float(x) for x in em["eval/success"]]
+      new_rows = _scalar_rows(
+        epoch + 1,
+        m,
+        cfg.seeds,
+        {
+          "wall_s": round(time.perf_counter() - wall0, 3),
+          "train_s": round(train_s, 3),
+          "env_steps": 0.0,
+          "episodes": 0.0,
+        },
+      )
+      for s, r in enumerate(new_rows):
+        r["env_steps"] = float(np.asarray(m["env_steps"])[s])
+        r["episodes"] = float(np.asarray(m["episodes"])[s])
+      rows.extend(new_rows)
+      if tb is not None:
+        for k, v in m.items():
+          tb.add_scalar(k, float(np.mean(v)), int(np.asarray(m["env_steps"]).mean()))
+      mean_eval = float(np.mean(last_eval))
+      if time_to_target is None and cfg.target_success and mean_eval >= cfg.target_success:
+        time_to_target, steps_to_target = train_s, float(np.mean(m["env_steps"]))
+      checkpoint.save(
+        ckpt_dir, epoch + 1, ts, {"train_s": train_s, "rows": rows, "config": cfg.to_dict()}
+      )
+      if bar is not None:
+        post = {"eval": f"{mean_eval:.2f}", "steps": f"{float(np.mean(m['env_steps'])):.3g}"}
+        if "train/success_rate" in m:
+          post["train"] = f"{float(np.mean(m['train/success_rate'])):.2f}"
+        bar.set_postfix(post)
+        bar.update(1)
+      if cfg.target_success and mean_eval >= cfg.target_success:
+        break
+      if cfg.max_episodes and float(np.min(m["episodes"])) >= cfg.max_episodes:
+        break
+  finally:
+    if bar is not None:
+      bar.close()
+    if tb is not None:
+      tb.close()
+  _write_csv(run_dir / "metrics.csv", rows)
+  if rows:
+    _plot(run_dir, rows)
+  from regrasp_mjx.export import export_policy
+
+  host = jax.device_get(ts)
+  for s in range(cfg.seeds):
+    one = jax.tree.map(lambda x, s=s: x[s], host)
+    extra = {"eval_success": last_eval[s], "epochs": epoch + 1}
+    export_policy(run_dir / f"policy_seed{s}.npz", cfg, one.policy_params, one.normalizer, s, extra)
+    if s == 0:
+      export_policy(run_dir / "policy.npz", cfg, one.policy_params, one.normalizer, s, extra)
+  return RunResult(
+    run_dir=run_dir,
+    eval_success=last_eval,
+    epochs=epoch + 1,
+    env_steps=float(np.mean(np.asarray(host.env_steps))),
+    compile_s=compile_s,
+    train_s=train_s,
+    wall_s=time.perf_counter() - wall0,
+    time_to_target_s=time_to_target,
+    steps_to_target=steps_to_target,
+  )
+
+
+def _write_csv(path: pathlib.Path, rows: list[dict[str, Any]]) -> None:
+  import io as _io
+
+  buf = _io.StringIO()
+  w = csv.DictWriter(buf, fieldnames=list(CSV_FIELDS), extrasaction="ignore")
+  w.writeheader()
+  for r in rows:
+    w.writerow({k: r.get(k, "") for k in CSV_FIELDS})
+  io.atomic_write_bytes(path, buf.getvalue().encode())

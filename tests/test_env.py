@@ -1,0 +1,136 @@
+"""The batched MJX environment: randomization in one batch, non-finite guard, delay and noise,
+and the Brax PPO peer baseline through the continuous-action adapter."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from regrasp_mjx import mdp
+from regrasp_mjx.config import EnvConfig
+from regrasp_mjx.env import RegraspEnv
+
+
+def test_friction_and_mass_vary_within_one_batch(cuboid_env):
+  """In one vmapped program, mu 0.1 slides at 0.25 rad while mu 0.5 sticks."""
+  env = cuboid_env
+
+  def hold(mu, mass, key):
+    task = env.reset_task(key, friction=mu, mass_g=mass, goal_mm=1000.0)
+    q = task.data.qpos.at[env.ids.wrist_qpos].set(0.25)
+    task = task.replace(data=task.data.replace(qpos=q), wrist_target=jnp.float32(0.25))
+    task = jax.lax.fori_loop(0, 25, lambda _, t: env.step_task(t, 0)[0], task)
+    return env.object_mm(task), env.model(task).body_mass[env.ids.object_body]
+
+  mus = jnp.array([0.1, 0.5, 0.1, 0.5])
+  masses = jnp.array([100.0, 100.0, 200.0, 200.0])
+  y, body_mass = jax.jit(jax.vmap(hold, in_axes=(0, 0, None)))(mus, masses, jax.random.PRNGKey(0))
+  y = np.array(y)
+  assert y[0] < -20 and y[2] < -20, y  # slides (towards -y for a positive wrist angle)
+  assert abs(y[1]) < 1 and abs(y[3]) < 1, y
+  # Coulomb sliding does not depend on mass: the two mu-0.1 objects slide alike, up to the
+  # soft wrist servo deflecting more under the heavier load (measured 2.5%).
+  assert y[0] == pytest.approx(y[2], rel=0.05)
+  np.testing.assert_allclose(np.array(body_mass), masses / 1000, rtol=1e-6)
+
+
+def test_inertia_follows_mass():
+  from regrasp_mjx import assets
+
+  m = assets.load_model("hammer")
+  ids, base = mdp.model_ids(m), mdp.base_params(m)
+  p = mdp.randomize(base, ids, 0.2, 510.0, np)  # twice the nominal 255 g
+  b = ids.object_body
+  np.testing.assert_allclose(p.body_inertia[b], 2 * base.body_inertia[b], rtol=1e-6)
+  np.testing.assert_allclose(p.body_mass[b], 0.510, rtol=1e-6)
+  assert np.allclose(p.geom_friction[list(ids.object_geoms), 0], 0.2)
+  pj = mdp.randomize(base, ids, jnp.float32(0.2), jnp.float32(510.0), jnp)
+  for a, c in zip(p, pj, strict=True):
+    np.testing.assert_allclose(np.array(c), a, rtol=1e-5)
+
+
+def test_nonfinite_state_ends_episode_with_finite_reward(cuboid_env, jit_step):
+  env = cuboid_env
+  keys = jax.random.split(jax.random.PRNGKey(1), 4)
+  tasks = jax.vmap(env.reset_task)(keys)
+  qvel = tasks.data.qvel.at[2, 0].set(jnp.nan)
+  tasks = tasks.replace(data=tasks.data.replace(qvel=qvel))
+  tasks, reward, done, metrics = jax.jit(jax.vmap(env.step_task))(tasks, jnp.zeros(4, jnp.int32))
+  assert np.isfinite(np.array(reward)).all()
+  np.testing.assert_array_equal(np.array(done), [0, 0, 1, 0])
+  np.testing.assert_array_equal(np.array(metrics["nonfinite"]), [0, 0, 1, 0])
+  assert float(metrics["success"][2]) == 0.0
+  obs = jax.vmap(env._observe)(tasks)
+  assert np.isfinite(np.array(obs)).all()
+
+
+def test_observation_delay_and_noise():
+  cfg = EnvConfig(obs_delay_steps=3, obs_noise_mm=2.0)
+  env = RegraspEnv(cfg)
+
+  def run(key):
+    task = env.reset_task(key, friction=0.1, mass_g=156.0, goal_mm=1000.0)
+    q = task.data.qpos.at[env.ids.wrist_qpos].set(0.3)
+    task = task.replace(data=task.data.replace(qpos=q), wrist_target=jnp.float32(0.3))
+
+    def body(t, _):
+      t, *_ = env.step_task(t, 0)
+      return t, (env._observe(t)[1], env.object_mm(t))
+
+    return jax.lax.scan(body, task, None, length=30)[1]
+
+  obs_o, true_o = map(np.array, jax.jit(run)(jax.random.PRNGKey(0)))
+  # The observation lags the truth by 3 control steps, plus 2 mm noise.
+  err = obs_o[3:] - true_o[:-3]
+  assert 1.0 < err.std() < 3.0 and abs(err.mean()) < 1.0
+  assert np.abs(obs_o[3:] - true_o[3:]).mean() > np.abs(err).mean()
+
+
+def test_brax_ppo_trains_through_the_adapter():
+  """Brax's own PPO runs on the environment unchanged (tiny budget: it runs, not that it learns)."""
+  from regrasp_mjx import brax_adapter
+
+  brax_adapter.install_device_put_replicated()
+  from brax.training.agents.ppo import train as ppo
+
+  env = brax_adapter.make_brax_env(EnvConfig())
+  assert env.action_size == 1
+  make_inference_fn, params, metrics = ppo.train(
+    environment=env,
+    num_timesteps=512,
+    episode_length=20,
+    num_envs=4,
+    batch_size=4,
+    num_minibatches=2,
+    unroll_length=8,
+    num_updates_per_batch=1,
+    num_evals=1,
+    num_eval_envs=4,
+    seed=0,
+    reward_scaling=0.001,
+  )
+  assert "eval/episode_success" in metrics
+  policy = make_inference_fn(params, deterministic=True)
+  state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+  action, _ = policy(state.obs, jax.random.PRNGKey(1))
+  assert action.shape == (1,) and -1.0 <= float(action[0]) <= 1.0
+
+
+def test_continuous_mapping():
+  from regrasp_mjx.brax_adapter import continuous_to_discrete
+
+  a = continuous_to_discrete(jnp.array([[-1.0], [-0.34], [-0.2], [0.0], [0.3], [0.34], [1.0]]))
+  np.testing.assert_array_equal(np.array(a), [2, 2, 0, 0, 0, 1, 1])
+
+
+def test_brax_state_interface(cuboid_env):
+  env = cuboid_env
+  state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+  assert state.obs.shape == (4,) and env.observation_size == 4 and env.action_size == 3
+  state2 = jax.jit(env.step)(state, jnp.int32(1))
+  assert set(state2.metrics) >= {"success", "dropped", "reward/distance", "reward/drop"}
+  assert float(state2.pipeline_state.wrist_target) == pytest.approx(0.01)
+  with pytest.raises(ValueError, match="unknown EnvConfig fields"):
+    EnvConfig.from_dict({**dataclasses.asdict(EnvConfig()), "bogus": 1})

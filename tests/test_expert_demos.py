@@ -1,0 +1,166 @@
+"""The scripted expert's success rate, and the demonstrations format and its validator."""
+
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from regrasp_mjx import demos, expert, io
+from regrasp_mjx.config import EnvConfig
+from regrasp_mjx.sim import RegraspSim
+
+RANDOMIZED = dict(friction_range=(0.1, 0.5), mass_range_g=(100.0, 200.0))
+
+
+def _c_expert_success(cfg, episodes, seed=0):
+  sim = RegraspSim(cfg, seed=seed)
+  wins = 0
+  for _ in range(episodes):
+    sim.reset()
+    while True:
+      r = sim.step(int(expert.expert_action(sim.object_mm, sim.goal_mm, sim.object_vel_mm_s)))
+      if r.done:
+        break
+    wins += r.success
+  return wins / episodes
+
+
+@pytest.mark.parametrize("settle", [False, True])
+def test_expert_success_on_the_c_twin(settle):
+  cfg = EnvConfig(success_after_grip=settle, **RANDOMIZED)
+  assert _c_expert_success(cfg, 100) >= 0.98
+
+
+def test_expert_success_in_mjx_batch(cuboid_env):
+  env = cuboid_env
+  n, horizon = 32, 110
+
+  def rollout(key):
+    k1, k2, k3 = jax.random.split(key, 3)
+    task = env.reset_task(
+      k1,
+      friction=jax.random.uniform(k2, (), minval=0.1, maxval=0.5),
+      mass_g=jax.random.uniform(k3, (), minval=100.0, maxval=200.0),
+    )
+
+    def body(carry, _):
+      t, done, win = carry
+      a = expert.expert_action(env.object_mm(t), t.goal_mm, env.object_vel_mm_s(t), xp=jnp)
+      t2, _, d, m = env.step_task(t, a)
+      win = jnp.where(done, win, m["success"])
+      t2 = jax.tree.map(lambda x, y: jnp.where(done, x, y), t, t2)
+      return (t2, done | (d > 0), win), None
+
+    (_, _, win), _ = jax.lax.scan(body, (task, jnp.array(False), jnp.array(0.0)), None, horizon)
+    return win
+
+  wins = jax.jit(jax.vmap(rollout))(jax.random.split(jax.random.PRNGKey(7), n))
+  assert float(wins.mean()) >= 0.98
+
+
+def test_shipped_demos_are_valid():
+  d = demos.load(demos.DEFAULT_DEMOS)
+  assert d.n_episodes == 6 and d.success.all() and d.obs_dim == 4
+  assert (d.goal_mm > 0).any() and (d.goal_mm < 0).any()
+
+
+def _good(tmp_path):
+  d = demos.record_expert(EnvConfig(), episodes=2, seed=3)
+  return d.to_arrays()
+
+
+def _corrupt(arrays, **changes):
+  a = dict(arrays)
+  for k, v in changes.items():
+    if v is None:
+      a.pop(k)
+    else:
+      a[k] = v
+  return a
+
+
+@pytest.mark.parametrize(
+  "mutate, msg",
+  [
+    (lambda a: _corrupt(a, actions=None), r"missing arrays \['actions'\]"),
+    (lambda a: _corrupt(a, extra=np.zeros(3)), r"unknown arrays \['extra'\]"),
+    (lambda a: _corrupt(a, actions=a["actions"].astype(np.float32)), "actions has dtype float32"),
+    (lambda a: _corrupt(a, obs=a["obs"][:, :3]), r"obs has shape \(\d+, 3\)"),
+    (lambda a: _corrupt(a, rewards=a["rewards"][:-1]), "rewards has shape"),
+    (
+      lambda a: _corrupt(
+        a,
+        obs=np.where(
+          np.arange(a["obs"].size).reshape(a["obs"].shape) == 5, np.nan, a["obs"]
+        ).astype(np.float32),
+      ),
+      "obs has 1 non-finite values",
+    ),
+    (
+      lambda a: _corrupt(
+        a, actions=np.where(np.arange(a["actions"].size) == 0, 7, a["actions"]).astype(np.int32)
+      ),
+      r"actions must be in \{0, 1, 2\}, found \[7\]",
+    ),
+    (
+      lambda a: _corrupt(a, episode_lengths=np.array([0, a["obs"].shape[0]], np.int64)),
+      "episode 0 is empty",
+    ),
+    (lambda a: _corrupt(a, episode_lengths=np.array([1, 1], np.int64)), "episode_lengths sum to 2"),
+    (lambda a: _corrupt(a, schema_version=np.array(9, np.int64)), "schema_version"),
+    (lambda a: _corrupt(a, object=np.array(["anvil", "cuboid"])), "unknown object 'anvil'"),
+    (
+      lambda a: _corrupt(a, metadata=np.frombuffer(b"{not json", np.uint8).copy()),
+      "not valid JSON",
+    ),
+  ],
+)
+def test_validator_rejects_each_fault(tmp_path, mutate, msg):
+  arrays = mutate(_good(tmp_path))
+  path = tmp_path / "bad.npz"
+  np.savez(path, **arrays)
+  with pytest.raises(demos.DemoFileError, match=msg) as e:
+    demos.load(path)
+  assert str(path) in str(e.value)
+
+
+def test_validator_rejects_files_that_are_not_demos(tmp_path):
+  (tmp_path / "empty.npz").write_bytes(b"")
+  with pytest.raises(demos.DemoFileError, match="file is empty"):
+    demos.load(tmp_path / "empty.npz")
+  (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04garbage")
+  with pytest.raises(demos.DemoFileError, match="not a readable .npz"):
+    demos.load(tmp_path / "junk.npz")
+  with pytest.raises(demos.DemoFileError, match="is a directory"):
+    demos.load(tmp_path)
+  np.savez(tmp_path / "obj.npz", obs=np.array([{"a": 1}], dtype=object))
+  with pytest.raises(demos.DemoFileError, match="without pickle"):
+    demos.load(tmp_path / "obj.npz")
+
+
+def test_record_and_validate_cli(tmp_path):
+  out = tmp_path / "d.npz"
+  cmd = [sys.executable, "-m", "regrasp_mjx.demos"]
+  r = subprocess.run(
+    cmd + ["record", "--episodes", "2", "--out", str(out)], capture_output=True, text=True
+  )
+  assert r.returncode == 0, r.stderr
+  assert demos.load(out).n_episodes == 2
+  r = subprocess.run(cmd + ["validate", str(out)], capture_output=True, text=True)
+  assert r.returncode == 0 and "valid, 2 episodes" in r.stdout
+  r = subprocess.run(
+    cmd + ["record", "--episodes", "0", "--out", str(out)], capture_output=True, text=True
+  )
+  assert r.returncode == 2 and r.stderr.strip() == "error: --episodes must be >= 1, got 0"
+  r = subprocess.run(cmd + ["validate", str(tmp_path / "none.npz")], capture_output=True, text=True)
+  assert r.returncode == 2 and "no such file" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_atomic_save_leaves_no_partial_file(tmp_path):
+  path = tmp_path / "x.npz"
+  with pytest.raises(TypeError):
+    io.atomic_save_npz(path, {"a": np.array([object()], dtype=object)})
+  assert not path.exists() and not list(tmp_path.iterdir())

@@ -1,0 +1,118 @@
+"""Loss functions against hand-computed values, and GAE against a Python loop."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from regrasp_mjx import losses
+
+
+def _gae_reference(r, v, nv, term, done, gamma, lam):
+  t_len, b = r.shape
+  adv = np.zeros_like(r)
+  for j in range(b):
+    nxt = 0.0
+    for t in reversed(range(t_len)):
+      delta = r[t, j] + gamma * nv[t, j] * (1 - term[t, j]) - v[t, j]
+      nxt = delta + gamma * lam * (1 - done[t, j]) * nxt
+      adv[t, j] = nxt
+  return adv
+
+
+def test_gae_matches_python_loop():
+  rng = np.random.default_rng(0)
+  shape = (17, 5)
+  r, v, nv = (rng.normal(size=shape).astype(np.float32) for _ in range(3))
+  done = (rng.uniform(size=shape) < 0.2).astype(np.float32)
+  term = done * (rng.uniform(size=shape) < 0.5)  # some ends are truncations
+  adv, tgt = losses.gae(
+    jnp.array(r), jnp.array(v), jnp.array(nv), jnp.array(term), jnp.array(done), 0.95, 0.9
+  )
+  ref = _gae_reference(r, v, nv, term, done, 0.95, 0.9)
+  np.testing.assert_allclose(np.array(adv), ref, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(np.array(tgt), ref + v, rtol=1e-5, atol=1e-5)
+
+
+def test_gae_hand_computed():
+  # Two steps, gamma 0.5, lambda 1: delta_1 = 1 + 0.5 * 0 * (1 - 1) - 0 = 1 (terminal);
+  # delta_0 = 0 + 0.5 * 2 - 1 = 0; A_0 = 0 + 0.5 * 1 * 1 = 0.5.
+  r = jnp.array([[0.0], [1.0]])
+  v = jnp.array([[1.0], [0.0]])
+  nv = jnp.array([[2.0], [5.0]])
+  term = jnp.array([[0.0], [1.0]])
+  adv, _ = losses.gae(r, v, nv, term, term, 0.5, 1.0)
+  np.testing.assert_allclose(np.array(adv)[:, 0], [0.5, 1.0])
+
+
+def test_gail_reward_formula():
+  # r = -log(1 - D), D = sigmoid(logit). logit 0: D = 0.5, r = log 2 = 0.6931.
+  # logit = log 3: D = 0.75, r = -log(0.25) = 1.3863. logit -> -inf: D -> 0, r -> 0.
+  r = losses.gail_reward(jnp.array([0.0, np.log(3.0), -30.0]))
+  np.testing.assert_allclose(np.array(r), [np.log(2), np.log(4), 0.0], atol=1e-6)
+  assert (np.array(losses.gail_reward(jnp.linspace(-5, 5, 11))) >= 0).all()
+
+
+def test_disc_loss_hand_computed():
+  # Expert logit log 3 (D = 0.75): -log 0.75 = 0.28768; policy logit 0 (D = 0.5): -log 0.5.
+  loss = losses.disc_loss(jnp.array([np.log(3.0)]), jnp.array([0.0]))
+  assert float(loss) == pytest.approx(-np.log(0.75) - np.log(0.5), rel=1e-6)
+  # With absorbing shares 0.5 / 0.25 and absorbing logit 0 (D = 0.5, both losses log 2):
+  # expert 0.5 * 0.28768 + 0.5 * 0.69315; policy 0.75 * 0.69315 + 0.25 * 0.69315.
+  loss = losses.disc_loss(jnp.array([np.log(3.0)]), jnp.array([0.0]), 0.0, 0.0, 0.5, 0.25)
+  assert float(loss) == pytest.approx(0.5 * 0.287682 + 0.5 * 0.693147 + 0.693147, rel=1e-5)
+
+
+def test_bc_loss_hand_computed():
+  # Uniform logits over 3 actions: cross-entropy log 3 whatever the label.
+  assert float(losses.bc_loss(jnp.zeros((4, 3)), jnp.array([0, 1, 2, 1]))) == pytest.approx(
+    np.log(3)
+  )
+  # logits [log 2, 0, 0] -> p = [0.5, 0.25, 0.25]; labels 0 and 1: (log 2 + log 4) / 2.
+  logits = jnp.array([[np.log(2.0), 0, 0]] * 2)
+  loss = losses.bc_loss(logits, jnp.array([0, 1]))
+  assert float(loss) == pytest.approx((np.log(2) + np.log(4)) / 2, rel=1e-6)
+
+
+def test_ppo_loss_hand_computed():
+  # One sample, uniform policy (log p = -log 3) with old log p = -log 3 + log 2: ratio 0.5.
+  # Advantage 1: min(0.5 * 1, clip(0.5, 0.8, 1.2) * 1) = 0.5 -> policy loss -0.5.
+  # Value 2 vs target 0: 0.5 * 4 = 2, weighted 0.5 -> 1. Entropy log 3, cost 0.1.
+  logits = jnp.zeros((1, 3))
+  loss, aux = losses.ppo_loss(
+    logits,
+    jnp.array([2.0]),
+    jnp.array([1]),
+    jnp.array([-np.log(3.0) + np.log(2.0)]),
+    jnp.array([1.0]),
+    jnp.array([0.0]),
+    0.2,
+    0.1,
+    0.5,
+  )
+  assert float(aux["policy_loss"]) == pytest.approx(-0.5, rel=1e-6)
+  assert float(aux["value_loss"]) == pytest.approx(2.0)
+  assert float(aux["entropy"]) == pytest.approx(np.log(3), rel=1e-6)
+  assert float(loss) == pytest.approx(-0.5 + 0.5 * 2.0 - 0.1 * np.log(3), rel=1e-6)
+  # Negative advantage -1 with ratio 0.5: min(-0.5, clip(0.5) = 0.8 * -1 = -0.8) = -0.8.
+  _, aux = losses.ppo_loss(
+    logits,
+    jnp.array([0.0]),
+    jnp.array([1]),
+    jnp.array([-np.log(3.0) + np.log(2.0)]),
+    jnp.array([-1.0]),
+    jnp.array([0.0]),
+    0.2,
+    0.0,
+    0.5,
+  )
+  assert float(aux["policy_loss"]) == pytest.approx(0.8, rel=1e-6)
+
+
+def test_bce_is_stable_for_large_logits():
+  x = jnp.array([100.0, -100.0])
+  out = np.array(losses.bce_with_logits(x, jnp.array([1.0, 0.0])))
+  assert np.isfinite(out).all() and (out < 1e-30).all()
+  assert jax.grad(lambda z: losses.bce_with_logits(z, 1.0))(jnp.float32(-100.0)) == pytest.approx(
+    -1.0
+  )

@@ -1,0 +1,124 @@
+"""The paper's MDP on hand-built values: reward, termination, observation, actions, goals."""
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from regrasp_mjx import mdp
+from regrasp_mjx.config import EnvConfig
+
+CFG = EnvConfig()
+
+
+def _out(obj, goal, gripped=False, grip_steps=0, step=1, cfg=CFG):
+  return mdp.outcome(np.float64(obj), goal, np.bool_(gripped), grip_steps, step, cfg)
+
+
+def test_reward_distance_and_drop():
+  # 35 mm from the goal, not dropped: reward = -(1 - 0) * 35 - 10000 * 0 = -35.
+  o = _out(5.0, 40.0)
+  assert o.reward == pytest.approx(-35.0) and not o.dropped and not o.terminal
+  # 210 mm away: dropped, reward = -(1 - 1) * 210 - 10000 * 1 = -10000, terminal.
+  o = _out(-170.0, 40.0)
+  assert o.dropped and o.reward == pytest.approx(-10000.0) and o.terminal and not o.success
+  # Exactly 200 mm is not dropped (Gamma needs > 200 mm).
+  assert not _out(-160.0, 40.0).dropped
+
+
+def test_grip_window_ends_paper_episode_with_success():
+  o = _out(31.0, 40.0)  # 9 mm <= 10 mm: grip
+  assert o.grip_now and o.gripped and o.success and o.terminal
+  o = _out(29.9, 40.0)  # 10.1 mm: no grip
+  assert not o.grip_now and not o.terminal
+
+
+def test_settle_mode_judges_after_the_grip():
+  cfg = dataclasses.replace(CFG, success_after_grip=True, settle_steps=3)
+  o = _out(31.0, 40.0, cfg=cfg)
+  assert o.grip_now and not o.terminal and not o.success
+  o = _out(45.0, 40.0, gripped=True, grip_steps=2, cfg=cfg)  # 3rd step after the grip, 5 mm
+  assert o.terminal and o.success and o.grip_steps == 3
+  o = _out(52.0, 40.0, gripped=True, grip_steps=2, cfg=cfg)  # overshot to 12 mm: failure
+  assert o.terminal and not o.success
+
+
+def test_truncation_at_episode_end():
+  o = _out(0.0, 40.0, step=CFG.episode_steps)
+  assert o.truncated and not o.terminal
+  assert not _out(0.0, 40.0, step=CFG.episode_steps - 1).truncated
+
+
+def test_actions_step_and_clip():
+  assert mdp.apply_action(0.0, 1, CFG) == pytest.approx(0.01)
+  assert mdp.apply_action(0.0, 2, CFG) == pytest.approx(-0.01)
+  assert mdp.apply_action(0.3, 0, CFG) == pytest.approx(0.3)
+  assert mdp.apply_action(0.875, 1, CFG) == pytest.approx(0.88)
+  assert mdp.apply_action(-0.88, 2, CFG) == pytest.approx(-0.88)
+  # Same arithmetic in jax.
+  assert float(mdp.apply_action(jnp.float32(0.875), jnp.int32(1), CFG, jnp)) == pytest.approx(0.88)
+
+
+def test_observation_layout():
+  obs = mdp.observation(0.2, -12.0, 40.0, 5.0, 0.1, CFG)
+  np.testing.assert_allclose(obs, [0.2, -12.0, 40.0, 52.0], rtol=1e-6)
+  cfg = dataclasses.replace(CFG, obs_velocities=True)
+  obs = mdp.observation(0.2, -12.0, 40.0, 5.0, 0.1, cfg)
+  np.testing.assert_allclose(obs, [0.2, -12.0, 40.0, 52.0, 5.0, 0.1], rtol=1e-6)
+  assert len(cfg.obs_names) == 6
+
+
+def test_goals_cover_both_sides_of_the_paper_set():
+  rng = np.random.default_rng(0)
+  g = mdp.sample_goal(rng.uniform(size=10000), rng.uniform(size=10000), CFG)
+  assert ((np.abs(g) >= 30) & (np.abs(g) <= 50)).all()
+  assert 0.45 < (g > 0).mean() < 0.55
+
+
+def test_finger_ramp():
+  cfg = dataclasses.replace(CFG, grip_close_s=0.1, grip_latency_s=0.04)
+  assert mdp.finger_target(False, 10, cfg) == mdp.FINGER_OPEN
+  assert mdp.finger_target(True, 2, cfg) == pytest.approx(mdp.FINGER_OPEN)  # still in latency
+  half = mdp.FINGER_OPEN + 0.5 * (mdp.FINGER_CLOSED - mdp.FINGER_OPEN)
+  assert mdp.finger_target(True, 4.5, cfg) == pytest.approx(half)  # 0.09 s - 0.04 s = half of 0.1
+  assert mdp.finger_target(True, 20, cfg) == pytest.approx(mdp.FINGER_CLOSED)
+
+
+@pytest.mark.parametrize(
+  "kwargs, msg",
+  [
+    ({"object": "anvil"}, "unknown object 'anvil'"),
+    ({"ctrl_dt": 0.021}, "multiple of sim_dt"),
+    ({"friction_range": (0.5, 0.1)}, "friction_range"),
+    ({"mass_range_g": (-1.0, 100.0)}, "mass_range_g"),
+    ({"episode_steps": 0}, "episode_steps"),
+    ({"obs_delay_steps": -1}, "obs_delay_steps"),
+    ({"grip_close_s": float("nan")}, "grip_close_s"),
+  ],
+)
+def test_config_rejects_bad_values(kwargs, msg):
+  with pytest.raises(ValueError, match=msg):
+    EnvConfig(**kwargs)
+
+
+def test_mjx_step_on_a_hand_built_state(cuboid_env, jit_step):
+  """Reward and observation of the jitted MJX step for an object placed by hand."""
+  import jax
+
+  env = cuboid_env
+  task = env.reset_task(jax.random.PRNGKey(0), friction=0.3, mass_g=156.0, goal_mm=40.0)
+  q = task.data.qpos.at[env.ids.object_y_qpos].set(0.005)  # O_p = 5 mm, level wrist: stays
+  task = task.replace(data=task.data.replace(qpos=q))
+  task, reward, done, metrics = jit_step(task, jnp.int32(1))
+  o = float(env.object_mm(task))
+  assert o == pytest.approx(5.0, abs=0.1)
+  assert float(reward) == pytest.approx(-(40.0 - o), abs=1e-3)
+  assert float(done) == 0.0 and float(task.wrist_target) == pytest.approx(0.01)
+  obs = np.array(env._observe(task))
+  np.testing.assert_allclose(obs[1:], [o, 40.0, 40.0 - o], atol=1e-3)
+  # The same object 195 mm past the goal side is dropped: reward -10000 and done.
+  q = task.data.qpos.at[env.ids.object_y_qpos].set(-0.165)
+  task = task.replace(data=task.data.replace(qpos=q))
+  _, reward, done, metrics = jit_step(task, jnp.int32(0))
+  assert float(reward) == -10000.0 and float(done) == 1.0 and float(metrics["dropped"]) == 1.0

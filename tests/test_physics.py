@@ -1,0 +1,109 @@
+"""Coulomb friction from a real contact: stiction below the friction angle, sliding above it.
+
+Acceptance of the environment: for mu in {0.1, 0.3, 0.5} on the cuboid, held at atan(mu) - 0.05
+rad for 3 s the object moves < 1 mm; held at atan(mu) + 0.05 rad it slides > 50 mm within 3 s,
+with an acceleration within 10% of g (sin(theta) - mu cos(theta)). theta is the wrist angle the
+servo actually holds (a soft servo deflects by about 3 mrad under the object's load).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from regrasp_mjx.config import EnvConfig
+from regrasp_mjx.sim import RegraspSim
+
+G = 9.81
+MUS = (0.1, 0.3, 0.5)
+STEPS = 150  # 3 s at 50 Hz
+# Goals are put out of reach so that the grip never closes during these holds.
+FAR_MM = 1000.0
+
+
+def _fit_acceleration(t, y_mm, wrist, mu):
+  """Least-squares y = y0 + v0 t + a t^2 / 2 while the object is on the palm (|y| < 80 mm)."""
+  sel = (t > 0.05) & (np.abs(y_mm) < 80)
+  assert sel.sum() >= 5, "too few samples on the palm to fit an acceleration"
+  c = np.polyfit(t[sel], y_mm[sel] / 1000.0, 2)
+  theta = wrist[sel].mean()
+  return -2 * c[0], G * (np.sin(theta) - mu * np.cos(theta))
+
+
+@pytest.fixture(scope="module")
+def mjx_holds(cuboid_env):
+  env = cuboid_env
+
+  def hold(theta, mu, key):
+    task = env.reset_task(key, friction=mu, mass_g=156.0, goal_mm=FAR_MM)
+    q = task.data.qpos.at[env.ids.wrist_qpos].set(theta)
+    task = task.replace(data=task.data.replace(qpos=q), wrist_target=theta)
+
+    def body(t, _):
+      t, *_ = env.step_task(t, 0)
+      return t, (env.object_mm(t), env.wrist_rad(t))
+
+    return jax.lax.scan(body, task, None, length=STEPS)[1]
+
+  thetas, mus = [], []
+  for mu in MUS:
+    for d in (-0.05, 0.05):
+      thetas.append(np.arctan(mu) + d)
+      mus.append(mu)
+  ys, ws = jax.jit(jax.vmap(hold, in_axes=(0, 0, None)))(
+    jnp.array(thetas), jnp.array(mus), jax.random.PRNGKey(0)
+  )
+  return np.array(thetas), np.array(mus), np.array(ys), np.array(ws)
+
+
+def test_mjx_stiction_and_sliding(mjx_holds):
+  thetas, mus, ys, ws = mjx_holds
+  t = np.arange(1, STEPS + 1) * 0.02
+  for i in range(len(thetas)):
+    moved = np.abs(ys[i] - 0.0).max()
+    if i % 2 == 0:
+      assert moved < 1.0, f"mu {mus[i]}: crept {moved:.3f} mm below the friction angle"
+    else:
+      assert moved > 50.0, f"mu {mus[i]}: slid only {moved:.1f} mm above the friction angle"
+      a, a_ref = _fit_acceleration(t, ys[i], ws[i], mus[i])
+      assert a == pytest.approx(a_ref, rel=0.10), f"mu {mus[i]}: a {a:.3f} vs {a_ref:.3f}"
+
+
+@pytest.mark.parametrize("mu", MUS)
+def test_c_twin_stiction_and_sliding(mu):
+  sim = RegraspSim(EnvConfig(friction_range=(mu, mu)))
+  for d, slides in ((-0.05, False), (0.05, True)):
+    sim.reset(goal_mm=FAR_MM)
+    theta = float(np.arctan(mu) + d)
+    sim.d.qpos[sim.ids.wrist_qpos] = theta
+    sim.set_wrist_target(theta)
+    ys, ws = [], []
+    for _ in range(STEPS):
+      sim.step(None)
+      ys.append(sim.object_mm)
+      ws.append(sim.wrist_rad)
+    ys, ws = np.array(ys), np.array(ws)
+    if not slides:
+      assert np.abs(ys).max() < 1.0
+    else:
+      assert np.abs(ys).max() > 50.0
+      a, a_ref = _fit_acceleration(np.arange(1, STEPS + 1) * 0.02, ys, ws, mu)
+      assert a == pytest.approx(a_ref, rel=0.10)
+
+
+def test_normal_force_follows_mass_times_g_cos_theta():
+  """The palm contact, not a joint, carries the weight: sum of normal forces = m g cos(theta)."""
+  import mujoco
+
+  sim = RegraspSim(EnvConfig(friction_range=(0.5, 0.5), mass_range_g=(200.0, 200.0)))
+  theta = 0.3
+  sim.d.qpos[sim.ids.wrist_qpos] = theta
+  sim.set_wrist_target(theta)
+  for _ in range(25):
+    sim.step(None)
+  f = np.zeros(6)
+  normal = 0.0
+  for i in range(sim.d.ncon):
+    mujoco.mj_contactForce(sim.m, sim.d, i, f)
+    normal += f[0]
+  assert normal == pytest.approx(0.2 * G * np.cos(sim.wrist_rad), rel=0.02)

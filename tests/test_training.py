@@ -1,0 +1,141 @@
+"""Tiny training runs of GAIL, PPO and BC; seeds, exact resume, corrupt checkpoints, bad flags.
+
+All runs share one small configuration per algorithm, so each program compiles once and later
+runs are served by the persistent compilation cache.
+"""
+
+import csv
+import dataclasses
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from regrasp_mjx import checkpoint, run, training
+from regrasp_mjx.config import EnvConfig, PPOConfig, TrainConfig
+
+
+def tiny(algo, **kw):
+  base = dict(
+    algo=algo,
+    env=EnvConfig(episode_steps=100),
+    num_envs=32,
+    unroll_length=8,
+    updates_per_epoch=16,
+    epochs=2,
+    eval_envs=20,
+    ppo=PPOConfig(num_minibatches=2, update_epochs=2),
+  )
+  return TrainConfig.cpu(**{**base, **kw})
+
+
+def _rows(path):
+  with open(path) as f:
+    return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def gail_two_seeds(tmp_path_factory):
+  out = tmp_path_factory.mktemp("gail")
+  res = run.train(tiny("gail", seeds=2, epochs=3), out, progress=False, log=lambda *_: None)
+  return out, res
+
+
+def test_gail_learns_and_seeds_differ(gail_two_seeds):
+  out, res = gail_two_seeds
+  rows = _rows(out / "metrics.csv")
+  assert {r["seed"] for r in rows} == {"0", "1"}
+  # The untrained policy's greedy action is one fixed tilt: about half the goals at best.
+  assert min(res.eval_success) >= 0.8, res.eval_success
+  s0 = [r["disc/d_policy"] for r in rows if r["seed"] == "0"]
+  s1 = [r["disc/d_policy"] for r in rows if r["seed"] == "1"]
+  assert s0 != s1, "two seeds gave the same run"
+  for f in ("config.json", "curves.png", "policy.npz", "policy_seed1.npz"):
+    assert (out / f).is_file(), f
+  assert checkpoint.list_checkpoints(out / "checkpoints")
+
+
+def test_bc_learns_from_demos(tmp_path):
+  cfg = tiny("bc", epochs=4)
+  trainer = training.make_trainer(cfg)
+  ts0 = jax.jit(jax.vmap(trainer.init))(training.seed_keys(cfg))
+  ev = jax.jit(jax.vmap(trainer.evaluate))
+  keys = jax.random.split(jax.random.PRNGKey(5), 1)
+  before = float(ev(ts0, keys)["eval/success"][0])
+  res = run.train(cfg, tmp_path, progress=False, log=lambda *_: None)
+  # BC sees [W_p, O_p, G_p, R_p] but the expert also watched the object's velocity, so
+  # imitation is imperfect; it must still beat the untrained policy clearly.
+  assert res.eval_success[0] >= before + 0.2, (before, res.eval_success)
+  assert float(_rows(tmp_path / "metrics.csv")[-1]["bc/loss"]) < np.log(3)
+
+
+def test_ppo_improves_its_return(tmp_path):
+  cfg = tiny("ppo", epochs=3)
+  res = run.train(cfg, tmp_path, progress=False, log=lambda *_: None)
+  rows = _rows(tmp_path / "metrics.csv")
+  assert res.env_steps == 3 * cfg.env_steps_per_epoch
+  assert float(rows[-1]["reward/env"]) > float(rows[0]["reward/env"])
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+  cfg = tiny("gail", epochs=2)
+  run.train(cfg, tmp_path / "a", progress=False, log=lambda *_: None)
+  run.train(dataclasses.replace(cfg, epochs=1), tmp_path / "b", progress=False, log=lambda *_: None)
+  run.train(cfg, tmp_path / "b", resume=True, progress=False, log=lambda *_: None)
+  a, b = _rows(tmp_path / "a" / "metrics.csv"), _rows(tmp_path / "b" / "metrics.csv")
+  keys = [k for k in a[0] if k not in ("wall_s", "train_s")]
+  assert [[r[k] for k in keys] for r in a] == [[r[k] for k in keys] for r in b]
+
+
+def test_corrupt_checkpoint_falls_back(tmp_path, capsys):
+  cfg = tiny("gail", epochs=2)
+  run.train(cfg, tmp_path, progress=False, log=lambda *_: None)
+  ckpts = checkpoint.list_checkpoints(tmp_path / "checkpoints")
+  assert len(ckpts) == 2
+  data = bytearray(ckpts[-1].read_bytes())
+  data[len(data) // 2] ^= 0xFF
+  ckpts[-1].write_bytes(bytes(data))
+  trainer = training.make_trainer(cfg)
+  template = jax.eval_shape(jax.vmap(trainer.init), training.seed_keys(cfg))
+  warnings = []
+  ts, record, path = checkpoint.load_latest(tmp_path / "checkpoints", template, warnings.append)
+  assert path == ckpts[0] and record["epoch"] == 1
+  assert len(warnings) == 1 and str(ckpts[-1]) in warnings[0]
+  ckpts[0].write_bytes(ckpts[0].read_bytes()[:100])
+  with pytest.raises(checkpoint.CheckpointError, match="not a readable .npz"):
+    checkpoint.load(ckpts[0], template)
+
+
+@pytest.mark.parametrize(
+  "flags, msg",
+  [
+    (["--num-envs", "-4"], "num_envs must be >= 1, got -4"),
+    (
+      ["--num-envs", "10", "--unroll-length", "3", "--ppo.num-minibatches", "4"],
+      "num_envs x unroll_length = 10 x 3 = 30 is not divisible by ppo.num_minibatches = 4",
+    ),
+    (["--demos", "missing.npz"], "--demos missing.npz: no such file"),
+    (["--object", "anvil"], "unknown object 'anvil'"),
+    (["--friction", "0.5", "0.1"], "friction_range must satisfy"),
+    (["--ppo.discount", "1.5"], "need 0 < discount < 1"),
+    (["--resume", "nowhere"], "no config.json there"),
+  ],
+)
+def test_bad_flags_fail_before_compiling(flags, msg):
+  r = subprocess.run(
+    [sys.executable, "train.py", *flags], capture_output=True, text=True, timeout=120
+  )
+  assert r.returncode == 2, r.stderr
+  assert r.stderr.strip().splitlines() == [f"error: {msg}"] or msg in r.stderr.strip()
+  assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_invalid_demos_file_is_rejected(tmp_path):
+  bad = tmp_path / "bad.npz"
+  np.savez(bad, obs=np.zeros((3, 4), np.float32))
+  r = subprocess.run(
+    [sys.executable, "train.py", "--demos", str(bad)], capture_output=True, text=True, timeout=120
+  )
+  assert r.returncode == 2 and "missing arrays" in r.stderr and str(bad) in r.stderr

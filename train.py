@@ -1,0 +1,129 @@
+"""Train a re-grasp policy: ``python train.py`` (GAIL, cpu preset, training cuboid, shipped demos).
+
+  python train.py --algo ppo --preset gpu --seeds 8
+  python train.py --algo bc --demos demos/cuboid.npz --out runs/bc
+  python train.py --resume runs/gail_cuboid_20261213-201500
+  python train.py --help        # every hyperparameter, with its documentation
+
+Ends by printing the evaluation success rate over random goals and where the run went.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+from regrasp_mjx import cli
+from regrasp_mjx.config import ALGOS, PRESETS, TrainConfig
+
+DEFAULT_CACHE = pathlib.Path.home() / ".cache" / "regrasp_mjx" / "jax"
+
+
+def parse(argv=None):
+  p = argparse.ArgumentParser(
+    description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+  )
+  p.add_argument("--algo", choices=ALGOS, default=None, help="algorithm (default gail)")
+  p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="hyperparameter preset")
+  p.add_argument("--object", default=None, help="object to train on (default cuboid)")
+  p.add_argument(
+    "--friction",
+    type=float,
+    nargs=2,
+    metavar=("LO", "HI"),
+    default=None,
+    help="randomize friction uniformly in [LO, HI]",
+  )
+  p.add_argument(
+    "--mass",
+    type=float,
+    nargs=2,
+    metavar=("LO_G", "HI_G"),
+    default=None,
+    help="randomize mass (g) uniformly in [LO_G, HI_G]",
+  )
+  p.add_argument(
+    "--out",
+    type=pathlib.Path,
+    default=None,
+    help="run folder (default runs/<algo>_<object>_<time>)",
+  )
+  p.add_argument("--resume", type=pathlib.Path, default=None, help="continue a run folder")
+  p.add_argument("--no-progress", action="store_true", help="no progress bar")
+  p.add_argument("--cache", type=pathlib.Path, default=DEFAULT_CACHE, help="JAX compilation cache")
+  cli.add_config_flags(p, skip={"algo", "preset"})
+  return p.parse_args(argv)
+
+
+def build_config(args) -> TrainConfig:
+  import dataclasses
+
+  ov = cli.overrides(args)
+  if args.algo:
+    ov.setdefault("top", {})["algo"] = args.algo
+  env_ov = ov.setdefault("env", {})
+  if args.object:
+    env_ov["object"] = args.object
+  if args.friction:
+    env_ov["friction_range"] = tuple(args.friction)
+  if args.mass:
+    env_ov["mass_range_g"] = tuple(args.mass)
+  cfg = PRESETS[args.preset]()
+  env = dataclasses.replace(cfg.env, **env_ov) if env_ov else cfg.env
+  ov.pop("env", None)
+  return cli.apply(dataclasses.replace(cfg, env=env), ov)
+
+
+def main(argv=None) -> int:
+  args = parse(argv)
+  try:
+    if args.resume is not None:
+      cfg_path = args.resume / "config.json"
+      if not cfg_path.is_file():
+        raise ValueError(f"--resume {args.resume}: no config.json there; not a run folder")
+      cfg = TrainConfig.from_dict(json.loads(cfg_path.read_text()))
+      if args.__dict__.get("top.epochs") is not None:
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, epochs=args.__dict__["top.epochs"])
+      out = args.resume
+    else:
+      cfg = build_config(args)
+      stamp = time.strftime("%Y%m%d-%H%M%S")
+      out = args.out or pathlib.Path("runs") / f"{cfg.algo}_{cfg.env.object}_{stamp}"
+      if out.exists() and any(out.iterdir()):
+        raise ValueError(f"--out {out} exists and is not empty; use --resume {out} to continue it")
+    if cfg.demos and not os.path.isfile(cfg.demos):
+      raise ValueError(f"--demos {cfg.demos}: no such file")
+  except (ValueError, TypeError, json.JSONDecodeError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+
+  import jax
+
+  args.cache.mkdir(parents=True, exist_ok=True)
+  jax.config.update("jax_compilation_cache_dir", str(args.cache))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+  from regrasp_mjx import run
+
+  try:
+    res = run.train(cfg, out, resume=args.resume is not None, progress=not args.no_progress)
+  except (ValueError, run.TrainingError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  succ = ", ".join(f"{s:.2f}" for s in res.eval_success)
+  print(
+    f"{cfg.algo} on {cfg.env.object}: eval success {succ} over {cfg.eval_envs} random goals "
+    f"after {res.epochs} epochs, {res.env_steps:,.0f} env steps"
+  )
+  print(f"compile {res.compile_s:.1f} s, training {res.train_s:.1f} s, total {res.wall_s:.1f} s")
+  print(f"run folder: {res.run_dir}  (policy: {res.run_dir / 'policy.npz'})")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
