@@ -179,8 +179,10 @@ class PPOConfig:
 
   learning_rate: float = 3e-4
   """Adam step size of the policy and value networks."""
-  discount: float = 0.95
-  """gamma (the paper's Table 3: 0.95)."""
+  discount: float = 0.99
+  """gamma. The paper's Table 3 uses 0.95 (the paper preset does too), a 20-step horizon that
+  is shorter than the ~30 steps of tilting before the object first moves; 0.99 lets PPO credit
+  the tilt with the sliding it causes."""
   gae_lambda: float = 0.95
   """GAE lambda."""
   clip_eps: float = 0.2
@@ -293,6 +295,9 @@ class TrainConfig:
   """Seeds trained at once (vmapped in one program)."""
   demos: str = ""
   """Demonstrations file for GAIL and BC ('' = the shipped six cuboid demonstrations)."""
+  checkpoint_every_s: float = 30.0
+  """Write a checkpoint when this many seconds passed since the last one, and at the end
+  (0: after every epoch). The batched environment state makes GPU checkpoints tens of MB."""
 
   def __post_init__(self):
     if self.algo not in ALGOS:
@@ -308,6 +313,8 @@ class TrainConfig:
     ):
       if getattr(self, name) < 1:
         raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+    if self.checkpoint_every_s < 0:
+      raise ValueError(f"checkpoint_every_s must be >= 0, got {self.checkpoint_every_s}")
     if self.max_episodes < 0 or not 0 <= self.target_success <= 1:
       raise ValueError(
         f"need max_episodes >= 0 and 0 <= target_success <= 1, got {self.max_episodes}, {self.target_success}"
@@ -351,8 +358,8 @@ class TrainConfig:
       env=env,
       num_envs=4096,
       unroll_length=32,
-      updates_per_epoch=4,
-      epochs=30,
+      updates_per_epoch=2,
+      epochs=60,
       eval_envs=1000,
       ppo=PPOConfig(num_minibatches=8, update_epochs=2),
     )

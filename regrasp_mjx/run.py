@@ -66,14 +66,28 @@ class RunResult:
   steps_to_target: float | None
 
 
-def compile_fns(trainer: training.Trainer, template):
-  """AOT-compiles init, epoch (donating its state) and evaluate; returns them and compile time."""
+def compile_fns(trainer: training.Trainer, state):
+  """AOT-compiles epoch (donating its state) and evaluate for ``state``'s shapes and shardings.
+
+  The two programs are lowered in turn and compiled concurrently: XLA compiles outside the GIL
+  and each program holds a full physics step, so with cores to spare this nearly halves the wait.
+  Returns (epoch, evaluate, seconds).
+  """
+  from concurrent.futures import ThreadPoolExecutor
+
   t0 = time.perf_counter()
-  init = jax.jit(jax.vmap(trainer.init)).lower(training.seed_keys(trainer.cfg)).compile()
-  epoch = jax.jit(jax.vmap(trainer.epoch), donate_argnums=0).lower(template).compile()
+  spec = jax.tree.map(
+    lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)),
+    state,
+  )
   keys = jax.ShapeDtypeStruct((trainer.cfg.seeds, 2), np.uint32)
-  evaluate = jax.jit(jax.vmap(trainer.evaluate)).lower(template, keys).compile()
-  return init, epoch, evaluate, time.perf_counter() - t0
+  lowered = [
+    jax.jit(jax.vmap(trainer.epoch), donate_argnums=0).lower(spec),
+    jax.jit(jax.vmap(trainer.evaluate)).lower(spec, keys),
+  ]
+  with ThreadPoolExecutor(len(lowered)) as pool:
+    epoch, evaluate = pool.map(lambda lo: lo.compile(), lowered)
+  return epoch, evaluate, time.perf_counter() - t0
 
 
 def load_run_state(source: str | pathlib.Path):
@@ -124,7 +138,7 @@ def _plot(run_dir: pathlib.Path, rows: list[dict]) -> None:
   for s in seeds:
     rs = [r for r in rows if r["seed"] == s]
     steps = [r["env_steps"] for r in rs]
-    wall = [r["wall_s"] for r in rs]
+    wall = [r["train_s"] for r in rs]
     ev = [r.get("eval/success", math.nan) for r in rs]
     tr = [r.get("train/success_rate", math.nan) for r in rs]
     ret = [r.get("reward/env", math.nan) for r in rs]
@@ -161,12 +175,8 @@ def train(
   template = jax.eval_shape(jax.vmap(trainer.init), training.seed_keys(cfg))
   run_dir.mkdir(parents=True, exist_ok=True)
   io.atomic_write_json(run_dir / "config.json", cfg.to_dict())
-  init, epoch_fn, evaluate, compile_s = compile_fns(trainer, template)
-  log(
-    f"compiled in {compile_s:.1f} s ({jax.devices()[0].device_kind}, {len(jax.devices())} device(s))"
-  )
 
-  start_epoch, rows, train_s = 0, [], 0.0
+  start_epoch, rows, train_s, init_s = 0, [], 0.0, 0.0
   found = (
     checkpoint.load_latest(ckpt_dir, template, warn=lambda m: log(f"warning: {m}"))
     if resume
@@ -180,8 +190,30 @@ def train(
   else:
     if resume:
       log(f"no valid checkpoint in {ckpt_dir}; starting from scratch")
-    ts = init(training.seed_keys(cfg))
+    t0 = time.perf_counter()
+    ts = jax.block_until_ready(jax.jit(jax.vmap(trainer.init))(training.seed_keys(cfg)))
+    init_s = time.perf_counter() - t0
   ts = training.shard_batch(ts)
+  epoch_fn, evaluate, compile_s = compile_fns(trainer, ts)
+  compile_s += init_s
+  log(
+    f"compiled in {compile_s:.1f} s ({jax.devices()[0].device_kind}, {len(jax.devices())} device(s))"
+  )
+  eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
+  if start_epoch == 0:
+    # Epoch 0: the untrained policy, so every curve starts where learning started.
+    em = jax.device_get(evaluate(ts, jax.random.split(eval_key, cfg.seeds)))
+    rows = _scalar_rows(
+      0,
+      {**em, "env_steps": np.zeros(cfg.seeds)},
+      cfg.seeds,
+      {
+        "wall_s": round(time.perf_counter() - wall0, 3),
+        "train_s": 0.0,
+        "env_steps": 0.0,
+        "episodes": 0.0,
+      },
+    )
 
   tb = None
   try:
@@ -203,8 +235,8 @@ def train(
       file=sys.stderr,
       dynamic_ncols=True,
     )
-  eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
   last_eval = [math.nan] * cfg.seeds
+  last_save = time.perf_counter()
   time_to_target = steps_to_target = None
   epoch = start_epoch
   try:
@@ -244,18 +276,24 @@ def train(
       mean_eval = float(np.mean(last_eval))
       if time_to_target is None and cfg.target_success and mean_eval >= cfg.target_success:
         time_to_target, steps_to_target = train_s, float(np.mean(m["env_steps"]))
-      checkpoint.save(
-        ckpt_dir, epoch + 1, ts, {"train_s": train_s, "rows": rows, "config": cfg.to_dict()}
+      stop = (cfg.target_success and mean_eval >= cfg.target_success) or (
+        cfg.max_episodes and float(np.min(m["episodes"])) >= cfg.max_episodes
       )
+      if (
+        stop or epoch + 1 == cfg.epochs or time.perf_counter() - last_save >= cfg.checkpoint_every_s
+      ):
+        checkpoint.save(
+          ckpt_dir, epoch + 1, ts, {"train_s": train_s, "rows": rows, "config": cfg.to_dict()}
+        )
+        last_save = time.perf_counter()
+      _write_csv(run_dir / "metrics.csv", rows)
       if bar is not None:
         post = {"eval": f"{mean_eval:.2f}", "steps": f"{float(np.mean(m['env_steps'])):.3g}"}
         if "train/success_rate" in m:
           post["train"] = f"{float(np.mean(m['train/success_rate'])):.2f}"
         bar.set_postfix(post)
         bar.update(1)
-      if cfg.target_success and mean_eval >= cfg.target_success:
-        break
-      if cfg.max_episodes and float(np.min(m["episodes"])) >= cfg.max_episodes:
+      if stop:
         break
   finally:
     if bar is not None:

@@ -24,6 +24,7 @@ def tiny(algo, **kw):
     num_envs=32,
     unroll_length=8,
     updates_per_epoch=16,
+    checkpoint_every_s=0.0,
     epochs=2,
     eval_envs=20,
     ppo=PPOConfig(num_minibatches=2, update_epochs=2),

@@ -1,0 +1,111 @@
+"""Brax's own PPO (``brax.training.agents.ppo.train``) on the same environment: the peer baseline.
+
+Same task, network sizes (128-128 policy and value), observation normalization, batch shape and
+evaluation-success metric as ``train.py --preset gpu --algo ppo``; the three discrete actions
+reach Brax's Gaussian head through ``regrasp_mjx.brax_adapter``. Prints env steps/s, the
+wall-clock time (and steps) of the first evaluation at or above the target, and writes JSON.
+
+  python bench/brax_ppo.py --num-envs 4096 --timesteps 20000000
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import pathlib
+import time
+
+
+def main():
+  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  p.add_argument("--num-envs", type=int, default=4096)
+  p.add_argument("--unroll-length", type=int, default=32)
+  p.add_argument("--num-minibatches", type=int, default=8)
+  p.add_argument("--timesteps", type=int, default=20_000_000)
+  p.add_argument("--evals", type=int, default=20)
+  p.add_argument("--eval-envs", type=int, default=1000)
+  p.add_argument("--target", type=float, default=0.95)
+  p.add_argument("--randomize", action="store_true", help="mu 0.1-0.5, mass 100-200 g")
+  p.add_argument("--out", type=pathlib.Path, default=None)
+  args = p.parse_args()
+
+  import jax
+
+  from regrasp_mjx import brax_adapter
+  from regrasp_mjx.config import EnvConfig
+
+  brax_adapter.install_device_put_replicated()
+  from brax.training.agents.ppo import networks as ppo_networks
+  from brax.training.agents.ppo import train as ppo
+
+  rand = dict(friction_range=(0.1, 0.5), mass_range_g=(100.0, 200.0)) if args.randomize else {}
+  cfg = EnvConfig(**rand)
+  env = brax_adapter.make_brax_env(cfg)
+  t0 = time.perf_counter()
+  log = []
+
+  def progress(step, metrics):
+    log.append(
+      {
+        "step": int(step),
+        "wall_s": time.perf_counter() - t0,
+        "eval_success": float(metrics.get("eval/episode_success", float("nan"))),
+      }
+    )
+    print(json.dumps(log[-1]), flush=True)
+
+  batch = args.num_envs * args.unroll_length // args.num_minibatches
+  ppo.train(
+    environment=env,
+    num_timesteps=args.timesteps,
+    episode_length=cfg.episode_steps,
+    num_envs=args.num_envs,
+    batch_size=batch // args.unroll_length * 1,
+    num_minibatches=args.num_minibatches,
+    unroll_length=args.unroll_length,
+    num_updates_per_batch=2,
+    learning_rate=3e-4,
+    entropy_cost=0.003,
+    discounting=0.99,
+    gae_lambda=0.95,
+    reward_scaling=0.01,
+    normalize_observations=True,
+    clipping_epsilon=0.2,
+    max_grad_norm=0.5,
+    num_evals=args.evals,
+    num_eval_envs=args.eval_envs,
+    seed=0,
+    network_factory=functools.partial(
+      ppo_networks.make_ppo_networks,
+      policy_hidden_layer_sizes=(128, 128),
+      value_hidden_layer_sizes=(128, 128),
+    ),
+    progress_fn=progress,
+  )
+  total = time.perf_counter() - t0
+  first = log[0]["wall_s"] if log else float("nan")
+  hit = next((r for r in log if r["eval_success"] >= args.target), None)
+  steps_s = (
+    (log[-1]["step"] - log[0]["step"]) / (log[-1]["wall_s"] - log[0]["wall_s"])
+    if len(log) > 1
+    else float("nan")
+  )
+  summary = {
+    "device": jax.devices()[0].device_kind,
+    "num_envs": args.num_envs,
+    "total_s": total,
+    "first_eval_s (compile + eval)": first,
+    "env_steps_per_s (incl. evals)": steps_s,
+    "time_to_target_s": hit["wall_s"] if hit else None,
+    "steps_to_target": hit["step"] if hit else None,
+    "best_eval_success": max(r["eval_success"] for r in log) if log else None,
+  }
+  print(json.dumps(summary, indent=1))
+  if args.out:
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"summary": summary, "log": log}, indent=1))
+
+
+if __name__ == "__main__":
+  main()

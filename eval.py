@@ -1,0 +1,231 @@
+"""Evaluate policies and the scripted expert on the paper's Table 4 grid: ``python eval.py POLICY``.
+
+  python eval.py runs/gail_cuboid_20261213-201500            # a run folder (its policy.npz)
+  python eval.py policies/gail_cuboid.npz hold --objects cuboid --trials 20
+  python eval.py run/checkpoints/ckpt_000020.npz --friction 0.2 --mass 150 --goals -40 40
+  python eval.py policy.npz --obs-noise 0 1 2 --obs-delay 0 2   # robustness sweep
+  python eval.py policy.npz --objects cuboid hammer --video 2   # MP4s in eval_out/videos
+
+POLICY is a run folder, a checkpoint, a numpy policy file, ``expert`` or ``hold`` (always
+action 0); the expert is always evaluated. Default grid: objects cuboid and cylinder (Table 4)
+plus hammer, cuboid_real and cylinder_real, friction 0.1 0.3 0.5, mass 120 150 200 g (the
+hammer's own 255 g is not on it), 50 random goals from |G| in [30, 50] mm per cell. Each object
+and each combination of --grip-latency, --obs-noise and --obs-delay (static settings) is one
+compiled program; friction, mass and goals are traced and share it.
+
+Writes OUT/table.txt, results.json, results.csv, heatmap_<policy>.png and
+trajectories_<policy>.png (and videos/ with --video) and prints the success table, the compile
+time and the run time. --video N renders N trials per policy (trial j on object j mod the
+number of objects, spread over its cells, first static setting); it needs an OpenGL backend:
+MUJOCO_GL=egl on a GPU, or osmesa (libosmesa6) on a headless CPU, which is tried when no
+backend or display is set. Bad arguments: one ``error: ...`` line on stderr, exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+DEFAULT_CACHE = pathlib.Path.home() / ".cache" / "regrasp_mjx" / "jax"
+GL_ERROR = (
+  "--video needs an OpenGL backend: set MUJOCO_GL=egl (GPU) or install libosmesa6 and use "
+  "MUJOCO_GL=osmesa"
+)
+# Creates one tiny offscreen context, the step that fails when a backend's library is missing.
+_GL_PROBE = (
+  "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); "
+  "r = mujoco.Renderer(m, 8, 8); r.render(); r.close()"
+)
+
+
+class _Parser(argparse.ArgumentParser):
+  """argparse with its usage errors as one line on stderr and exit status 2."""
+
+  def error(self, message: str):
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def parse(argv=None) -> argparse.Namespace:
+  p = _Parser(
+    description=__doc__.split("\n")[0],
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+    epilog="\n".join(__doc__.split("\n")[2:]),
+  )
+  p.add_argument("policies", nargs="*", metavar="POLICY", help="run folder, checkpoint, .npz, hold")
+  p.add_argument("--objects", nargs="*", default=None, help="objects (default: all five)")
+  p.add_argument("--friction", nargs="*", type=float, default=None, help="friction values")
+  p.add_argument("--mass", nargs="*", type=float, default=None, help="masses in g")
+  p.add_argument("--trials", type=int, default=None, help="trials per cell (default 50)")
+  p.add_argument(
+    "--goals",
+    nargs="*",
+    type=float,
+    default=None,
+    help="explicit goals in mm instead of random ones (cycled to --trials, which defaults to "
+    "their number)",
+  )
+  p.add_argument("--seed", type=int, default=0, help="seed of the goals and noise keys")
+  p.add_argument("--grip-latency", nargs="*", type=float, default=[0.0], help="grip latencies s")
+  p.add_argument("--obs-noise", nargs="*", type=float, default=[0.0], help="obs noise std mm")
+  p.add_argument("--obs-delay", nargs="*", type=int, default=[0], help="obs delays in steps")
+  p.add_argument("--obs-velocities", action="store_true", help="6-D observations (with velocities)")
+  p.add_argument(
+    "--success-after-grip",
+    action="store_true",
+    help="report success after the grip closed and the object settled (default: the paper's)",
+  )
+  p.add_argument(
+    "--video", type=int, default=0, metavar="N", help="render N trials per policy to MP4"
+  )
+  p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("eval_out"), help="output folder")
+  p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+  p.add_argument("--cache", type=pathlib.Path, default=DEFAULT_CACHE, help="JAX compilation cache")
+  return p.parse_args(argv)
+
+
+def choose_gl() -> str | None:
+  """Sets MUJOCO_GL for offscreen rendering before mujoco is imported; returns an error or None.
+
+  An explicit MUJOCO_GL or a display is kept; otherwise osmesa, then egl, is tried. Each
+  candidate is tried in a subprocess: MuJoCo fixes its backend at import, and a backend whose
+  library is missing fails only when the first context is made.
+  """
+  if "mujoco" in sys.modules:  # called in-process after an import: the backend is fixed
+    return None
+  if os.environ.get("MUJOCO_GL"):
+    candidates = [os.environ["MUJOCO_GL"]]
+  elif os.environ.get("DISPLAY") or os.environ.get("PYOPENGL_PLATFORM"):
+    candidates = [""]
+  else:
+    candidates = ["osmesa", "egl"]
+  for gl in candidates:
+    env = dict(os.environ)
+    if gl:
+      env["MUJOCO_GL"] = gl
+    try:
+      r = subprocess.run(
+        [sys.executable, "-c", _GL_PROBE], env=env, capture_output=True, timeout=120
+      )
+    except (OSError, subprocess.TimeoutExpired):
+      continue
+    if r.returncode == 0:
+      if gl:
+        os.environ["MUJOCO_GL"] = gl
+      return None
+  return GL_ERROR
+
+
+def build(args: argparse.Namespace):
+  """(grid, env config, policy specs) from the flags; raises ValueError for a bad grid."""
+  from regrasp_mjx import evaluation as ev
+  from regrasp_mjx.config import EnvConfig
+
+  if args.trials is not None and args.trials < 1:
+    raise ValueError(f"--trials must be >= 1, got {args.trials}")
+  if args.video < 0:
+    raise ValueError(f"--video must be >= 0, got {args.video}")
+  trials = args.trials
+  if trials is None:
+    trials = len(args.goals) if args.goals else ev.DEFAULT_TRIALS
+  grid = ev.Grid(
+    objects=tuple(ev.DEFAULT_OBJECTS if args.objects is None else args.objects),
+    friction=tuple(ev.DEFAULT_FRICTION if args.friction is None else args.friction),
+    mass_g=tuple(ev.DEFAULT_MASS_G if args.mass is None else args.mass),
+    trials=trials,
+    goals_mm=None if args.goals is None else tuple(args.goals),
+    seed=args.seed,
+    grip_latency_s=tuple(args.grip_latency),
+    obs_noise_mm=tuple(args.obs_noise),
+    obs_delay_steps=tuple(args.obs_delay),
+    success_after_grip=args.success_after_grip,
+  )
+  for spec in args.policies:
+    ev.check_policy_spec(spec)
+  return grid, EnvConfig(obs_velocities=args.obs_velocities)
+
+
+def render_videos(result, out_dir: pathlib.Path, log=print) -> list[pathlib.Path]:
+  """One video per recorded trial and policy (the trials the sweep kept the qpos of)."""
+  from regrasp_mjx import evaluation as ev
+  from regrasp_mjx import render
+
+  paths = []
+  for run in result.runs:
+    if run.setting != result.grid.settings[0]:
+      continue
+    for p, name in enumerate(run.policies):
+      for r, k in enumerate(run.video_k):
+        end = int(run.summary["end_step"][p, k])
+        ok = "success" if run.summary["grip_step"][p, k] >= 0 else "fail"
+        mu, mass, goal = float(run.friction[k]), float(run.mass_g[k]), float(run.goal_mm[k])
+        stem = ev.safe_name(f"{name}_{run.object}_mu{mu:g}_m{mass:g}_g{goal:+.0f}")
+        path = render.render_trial(
+          run.object,
+          run.qpos[: end + 1, p, r],
+          out_dir / "videos" / f"{stem}.mp4",
+          goal_mm=goal,
+          caption=f"{name}: {run.object}, mu {mu:g}, {mass:g} g ({ok})",
+          ctrl_dt=run.ctrl_dt,
+        )
+        log(f"video: {path}")
+        paths.append(path)
+  return paths
+
+
+def main(argv=None) -> int:
+  wall0 = time.perf_counter()
+  args = parse(argv)
+  if args.video > 0:
+    err = choose_gl()
+    if err:
+      print(f"error: {err}", file=sys.stderr)
+      return 2
+  try:
+    grid, env_cfg = build(args)
+  except ValueError as e:
+    print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+    return 2
+
+  import jax
+
+  args.cache.mkdir(parents=True, exist_ok=True)
+  jax.config.update("jax_compilation_cache_dir", str(args.cache))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+  from regrasp_mjx import evaluation as ev
+
+  try:
+    policies = ev.load_policies(args.policies)
+    result = ev.Evaluator().sweep(policies, grid, env_cfg, video=args.video, log=print)
+  except ValueError as e:
+    print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+    return 2
+  paths = ev.write_outputs(result, args.out, plots=not args.no_plots)
+  print()
+  print(f"criterion: {ev.criterion_text(grid, env_cfg)}")
+  print(ev.format_table(result.records, "success"))
+  print()
+  n_trials = len(result.policies) * sum(len(r.friction) for r in result.runs)
+  print(
+    f"compile {result.compile_s:.1f} s ({result.compiled} of {result.programs} programs compiled), "
+    f"sweep run {result.run_s:.1f} s for {n_trials} trials ({jax.devices()[0].device_kind})"
+  )
+  if args.video > 0:
+    try:
+      render_videos(result, args.out)
+    except (ImportError, OSError, RuntimeError, AttributeError) as e:
+      print(f"error: {GL_ERROR} ({type(e).__name__}: {str(e).splitlines()[0]})", file=sys.stderr)
+      return 2
+  print(
+    f"wrote {paths['table']}, {paths['json'].name}, {paths['csv'].name} and plots in {args.out}"
+  )
+  print(f"total wall time {time.perf_counter() - wall0:.1f} s")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

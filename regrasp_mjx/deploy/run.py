@@ -1,0 +1,1119 @@
+"""The deployment controller: camera frame -> marker estimate -> policy -> PD -> UDP COMMAND.
+
+``python -m regrasp_mjx.deploy.run --policy P --robot HOST:PORT --camera SOURCE
+--calibration camera.json [--trials N] [--log out.csv]`` runs re-grasp trials against a robot
+that speaks ``docs/PROTOCOL.md``: the real hand, or ``python -m regrasp_mjx.deploy.simrobot``.
+A trial is a RESET (resent until ACKed), then one tick per control period:
+
+1. the newest FEEDBACK gives the wrist angle W_p; every camera frame, as it arrives, goes
+   through the marker estimator and gives O_p;
+2. while approaching, if both are younger than ``hold_s`` the policy sees
+   [W_p, O_p, G_p, |O_p - G_p|] and moves its wrist target by one 0.01 rad step (or holds);
+3. ``pd.SafetyFilter`` turns the target into the COMMAND (the paper's PD, Kp = 0.1), holding
+   the last safe command when feedback or the marker is late and latching STOP when either is
+   older than ``stop_s`` or the robot reports a fault;
+4. once the estimate is within the grip radius of the goal the grip closes, the wrist holds for
+   ``grip_s`` and then returns to where it started.
+
+Every tick is a CSV row (``--log``), every trial a summary line (and a JSON line with
+``--summary``). Nothing but ``SafetyFilter``'s output is ever sent, and every COMMAND is
+checked once more just before it leaves (``command_ok``), so no input can put a non-finite or
+out-of-range command on the wire.
+
+Time. Every time here is read from one ``ScaledClock``: ``time.monotonic() * factor``. The
+simulated robot takes the same ``--realtime-factor``, so two processes on one host agree on a
+clock that runs ``factor`` times faster than the wall, and every duration (control period,
+hold and stop times, camera latency) keeps its meaning in simulated seconds.
+
+Camera sources. ``udp:HOST:PORT`` subscribes to the simulated robot's frame stream (JPEG
+datagrams, format below); any other SOURCE goes to ``camera.open_source`` and is read by a
+thread that keeps the newest frame (stamped when the thread got it).
+
+Frame stream (``udp:``): the client sends a 6-byte SUBSCRIBE datagram ``b"RGFS"`` + u16
+version to the server every ``SUBSCRIBE_EVERY_S``; the server streams frames to every client
+heard from within ``SUBSCRIPTION_S``. A frame is one datagram (at most 65,507 bytes)::
+
+  magic "RGFM" | version u16 | reserved u16 | seq u32 | t_capture f64 | t_send f64 |
+  n u32 | n bytes of greyscale JPEG | crc32 u32 (of every byte before it)
+
+``t_capture`` is the exposure time in the sender's clock (the same clock on one host). The
+client drops datagrams that fail the checks and frames not newer than the newest it accepted.
+
+Imports numpy, OpenCV and the standard library only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import select
+import socket
+import struct
+import sys
+import threading
+import time
+import zlib
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import cv2
+import numpy as np
+
+from regrasp_mjx.deploy import camera as camera_lib
+from regrasp_mjx.deploy import link, pd, protocol
+from regrasp_mjx.deploy.calibrate import CameraCalibration
+from regrasp_mjx.deploy.marker import MarkerEstimator
+from regrasp_mjx.deploy.policy import NumpyPolicy, load_policy, save_policy
+
+# ---------------------------------------------------------------------------------------------
+# Time.
+
+
+class ScaledClock:
+  """``time.monotonic() * factor``: simulated seconds that run ``factor`` times the wall's."""
+
+  def __init__(self, factor: float = 1.0):
+    if not (math.isfinite(factor) and factor > 0):
+      raise ValueError(f"realtime factor must be finite and > 0, got {factor}")
+    self.factor = float(factor)
+
+  def __call__(self) -> float:
+    return time.monotonic() * self.factor
+
+  def wall(self, duration: float) -> float:
+    """Wall seconds of a clock duration."""
+    return max(0.0, duration) / self.factor
+
+  def sleep(self, duration: float) -> None:
+    time.sleep(self.wall(duration))
+
+
+# ---------------------------------------------------------------------------------------------
+# The frame stream of the simulated robot.
+
+FRAME_MAGIC = b"RGFM"
+SUBSCRIBE_MAGIC = b"RGFS"
+FRAME_VERSION = 1
+FRAME_HEADER = struct.Struct("<4sHHIddI")
+FRAME_CRC = struct.Struct("<I")
+SUBSCRIBE = SUBSCRIBE_MAGIC + struct.pack("<H", FRAME_VERSION)
+MAX_DATAGRAM = 65507
+"""The largest UDP payload over IPv4; a frame that does not fit is re-encoded at lower quality."""
+SUBSCRIBE_EVERY_S = 0.25
+"""How often a client renews its subscription (clock seconds)."""
+SUBSCRIPTION_S = 1.0
+"""A server streams to a client for this long after its last SUBSCRIBE (clock seconds)."""
+
+
+class Frame(NamedTuple):
+  """One camera frame as the controller sees it."""
+
+  image: np.ndarray
+  """Greyscale (or BGR) uint8."""
+  t_capture: float
+  """Exposure time, controller clock."""
+  seq: int
+  t_received: float
+
+
+def encode_frame(image: np.ndarray, seq: int, t_capture: float, quality: int = 85) -> bytes:
+  """JPEG-compresses ``image`` into a frame datagram body (t_send filled by ``stamp_frame``).
+
+  Lowers the JPEG quality in steps of 10 until the datagram fits ``MAX_DATAGRAM``; raises
+  ValueError if even quality 5 does not fit.
+  """
+  overhead = FRAME_HEADER.size + FRAME_CRC.size
+  q = int(quality)
+  while True:
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, q])
+    if not ok:
+      raise ValueError("JPEG encoding failed")
+    if len(buf) + overhead <= MAX_DATAGRAM:
+      break
+    if q <= 5:
+      raise ValueError(f"frame does not fit a datagram even at JPEG quality {q}")
+    q = max(5, q - 10)
+  head = FRAME_HEADER.pack(FRAME_MAGIC, FRAME_VERSION, 0, seq % (1 << 32), t_capture, 0.0, len(buf))
+  return head + buf.tobytes()
+
+
+def stamp_frame(body: bytes, t_send: float) -> bytes:
+  """Sets ``t_send`` of an ``encode_frame`` body and appends the CRC: the datagram to send."""
+  data = bytearray(body)
+  struct.pack_into("<d", data, 20, t_send)
+  return bytes(data) + FRAME_CRC.pack(zlib.crc32(data))
+
+
+def parse_frame(data: bytes | memoryview) -> tuple[int, float, float, memoryview] | str:
+  """Checks a frame datagram; returns (seq, t_capture, t_send, jpeg bytes) or the reason."""
+  data = memoryview(data)
+  n = len(data)
+  if n < FRAME_HEADER.size + FRAME_CRC.size:
+    return "short"
+  magic, version, _, seq, t_capture, t_send, size = FRAME_HEADER.unpack_from(data)
+  if magic != FRAME_MAGIC:
+    return "bad_magic"
+  if version != FRAME_VERSION:
+    return "bad_version"
+  if n != FRAME_HEADER.size + size + FRAME_CRC.size:
+    return "bad_length"
+  if FRAME_CRC.unpack_from(data, n - FRAME_CRC.size)[0] != zlib.crc32(data[: n - FRAME_CRC.size]):
+    return "bad_crc"
+  if not (math.isfinite(t_capture) and math.isfinite(t_send)):
+    return "non_finite"
+  return seq, t_capture, t_send, data[FRAME_HEADER.size : n - FRAME_CRC.size]
+
+
+class UdpFrameSource:
+  """Subscribes to a frame server and returns its newest frame from ``poll``.
+
+  Only the newest datagram of a burst is JPEG-decoded (older ones are superseded), so a
+  backlog costs no decoding. ``counts``: received, accepted, old (not newer than the last
+  accepted), decode_error and one key per parse reason.
+  """
+
+  def __init__(
+    self,
+    server: link.Address,
+    *,
+    clock: Callable[[], float] = time.monotonic,
+    bind: link.Address = (link.LOOPBACK, 0),
+  ):
+    self.server = server
+    self.clock = clock
+    self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+      self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+      self._sock.bind(bind)
+      self._sock.setblocking(False)
+    except OSError:
+      self._sock.close()
+      raise
+    self._buf = bytearray(MAX_DATAGRAM + 1)
+    self._last_sub = -math.inf
+    self._newest_t = -math.inf
+    self.counts: dict[str, int] = dict.fromkeys(
+      ("received", "accepted", "old", "decode_error", "socket_errors"), 0
+    )
+
+  def fileno(self) -> int:
+    return self._sock.fileno()
+
+  def subscribe(self) -> None:
+    try:
+      self._sock.sendto(SUBSCRIBE, self.server)
+    except OSError:
+      self.counts["socket_errors"] += 1
+    self._last_sub = self.clock()
+
+  def poll(self) -> Frame | None:
+    """The newest frame received since the last call, or None."""
+    if self.clock() - self._last_sub >= SUBSCRIBE_EVERY_S:
+      self.subscribe()
+    best = None
+    for _ in range(256):
+      try:
+        n, _ = self._sock.recvfrom_into(self._buf)
+      except (BlockingIOError, InterruptedError):
+        break
+      except OSError:
+        self.counts["socket_errors"] += 1
+        continue
+      self.counts["received"] += 1
+      parsed = parse_frame(memoryview(self._buf)[:n])
+      if isinstance(parsed, str):
+        self.counts[parsed] = self.counts.get(parsed, 0) + 1
+        continue
+      seq, t_capture, _, jpeg = parsed
+      if t_capture <= self._newest_t or (best is not None and t_capture <= best[1]):
+        self.counts["old"] += 1
+        continue
+      if best is not None:
+        self.counts["old"] += 1  # superseded within this burst
+      best = (seq, t_capture, bytes(jpeg))
+    if best is None:
+      return None
+    seq, t_capture, jpeg = best
+    image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+      self.counts["decode_error"] += 1
+      return None
+    self._newest_t = t_capture
+    self.counts["accepted"] += 1
+    return Frame(image, t_capture, seq, self.clock())
+
+  def close(self) -> None:
+    self._sock.close()
+
+
+class ThreadedSource:
+  """Reads a ``camera.FrameSource`` on a thread and keeps the newest frame for ``poll``.
+
+  Frames are stamped with the clock when the thread got them: the sources' own timestamps are
+  not in the controller's clock (a folder's are index / fps), so the time the camera took to
+  deliver a frame is invisible here and adds to the real latency. ``min_interval_s`` paces
+  sources that would otherwise be read as fast as possible (folders, video files).
+  """
+
+  def __init__(
+    self,
+    source: camera_lib.FrameSource,
+    *,
+    clock: Callable[[], float] = time.monotonic,
+    min_interval_s: float = 0.0,
+  ):
+    self.source = source
+    self.clock = clock
+    self.min_interval_s = min_interval_s
+    self._lock = threading.Lock()
+    self._newest: Frame | None = None
+    self._seq = 0
+    self._stop = threading.Event()
+    self.exhausted = False
+    self.error: Exception | None = None
+    self._thread = threading.Thread(target=self._run, name="camera", daemon=True)
+    self._thread.start()
+
+  def _run(self) -> None:
+    try:
+      while not self._stop.is_set():
+        t0 = self.clock()
+        image, _ = self.source.read()
+        if image is None:
+          self.exhausted = True
+          return
+        with self._lock:
+          self._newest = Frame(image, self.clock(), self._seq, self.clock())
+          self._seq += 1
+        rest = self.min_interval_s - (self.clock() - t0)
+        if rest > 0:
+          self._stop.wait(rest / getattr(self.clock, "factor", 1.0))
+    except Exception as e:  # a broken camera must surface as a stale marker, not a dead thread
+      self.error = e
+      self.exhausted = True
+
+  def poll(self) -> Frame | None:
+    with self._lock:
+      frame, self._newest = self._newest, None
+    return frame
+
+  def close(self) -> None:
+    self._stop.set()
+    self._thread.join(timeout=2.0)
+    self.source.close()
+
+
+def open_camera(
+  spec: str, *, clock: Callable[[], float] = time.monotonic, fps: float | None = None
+) -> UdpFrameSource | ThreadedSource:
+  """``udp:HOST:PORT`` (the simulated robot's stream) or any ``camera.open_source`` spec."""
+  if spec.startswith("udp:"):
+    return UdpFrameSource(parse_address(spec[4:]), clock=clock)
+  src = camera_lib.open_source(spec)
+  return ThreadedSource(src, clock=clock, min_interval_s=1.0 / fps if fps else 0.0)
+
+
+def parse_address(text: str) -> link.Address:
+  """``HOST:PORT`` -> (host, port); raises ValueError naming the text."""
+  host, sep, port = text.rpartition(":")
+  if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
+    raise ValueError(f"expected HOST:PORT, got {text!r}")
+  return host, int(port)
+
+
+# ---------------------------------------------------------------------------------------------
+# Where the marker is: the estimator's geometry, as a JSON file.
+
+MARKER_FORMAT = "regrasp_mjx.marker_setup"
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class MarkerSetup:
+  """What ``MarkerEstimator`` needs besides the intrinsics (see docs/DEPLOY.md, Frames)."""
+
+  palm_from_camera: tuple[tuple[float, ...], ...]
+  """T_palm_cam, 4x4, mm: the camera is fixed to the hand."""
+  marker_size_mm: float
+  marker_id: int
+  kind: str = "aruco"
+  marker_offset_mm: tuple[float, float, float] = (0.0, 55.0, 30.0)
+  """Marker pattern centre relative to the object's reference point, palm axes."""
+
+  def estimator(self, camera: CameraCalibration) -> MarkerEstimator:
+    return MarkerEstimator(
+      camera,
+      self.marker_size_mm,
+      self.marker_id,
+      self.kind,
+      palm_from_camera=np.asarray(self.palm_from_camera, float),
+      marker_offset_mm=self.marker_offset_mm,
+    )
+
+  def to_json(self) -> dict:
+    return {"format": MARKER_FORMAT, "format_version": 1, **dataclasses.asdict(self)}
+
+  def save(self, path: str | os.PathLike) -> pathlib.Path:
+    from regrasp_mjx.io import atomic_write_json
+
+    return atomic_write_json(path, self.to_json())
+
+  @classmethod
+  def load(cls, path: str | os.PathLike) -> MarkerSetup:
+    """Reads ``save``'s file; raises ValueError naming the file and the problem."""
+    where = f"marker setup {path}"
+    try:
+      obj = json.loads(pathlib.Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+      raise ValueError(f"{where}: {e}") from e
+    if not isinstance(obj, dict) or obj.get("format") != MARKER_FORMAT:
+      raise ValueError(f"{where}: not a {MARKER_FORMAT} file")
+    fields = {f.name for f in dataclasses.fields(cls)}
+    try:
+      kw = {k: v for k, v in obj.items() if k in fields}
+      kw["palm_from_camera"] = tuple(tuple(float(x) for x in row) for row in kw["palm_from_camera"])
+      kw["marker_offset_mm"] = tuple(float(x) for x in kw.get("marker_offset_mm", (0, 55, 30)))
+      return cls(**kw)
+    except (KeyError, TypeError, ValueError) as e:
+      raise ValueError(f"{where}: {e}") from e
+
+  @classmethod
+  def from_scene(cls, scene: Any) -> MarkerSetup:
+    """The geometry of a ``synthetic.HandScene`` (what the simulated robot renders)."""
+    return cls(
+      palm_from_camera=tuple(tuple(float(x) for x in row) for row in scene.T_palm_cam()),
+      marker_size_mm=float(scene.marker_size_mm),
+      marker_id=int(scene.marker_id),
+      kind=scene.marker_kind,
+      marker_offset_mm=tuple(float(x) for x in scene.marker_offset_mm),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# A hand-built policy: for testing the loop without a trained one.
+
+_OBS_NAMES = ["wrist_angle_rad", "object_pos_mm", "goal_pos_mm", "distance_mm"]
+_OBS_UNITS = ["rad", "mm", "mm", "mm"]
+# config.ACTIONS, repeated because importing config pulls in the MuJoCo asset loader.
+_ACTIONS = ["hold", "+0.01 rad", "-0.01 rad"]
+
+
+def save_tilt_policy(
+  path: str | os.PathLike,
+  *,
+  tilt_rad: float = 0.34,
+  ramp_mm: float = 40.0,
+  deadband_rad: float = 0.005,
+  gain: float = 100.0,
+) -> pathlib.Path:
+  """Writes a 4-3-2-3 ReLU policy that steers the wrist to a tilt set by the goal error.
+
+  With e = G_p - O_p the wanted wrist angle is w* = -clip(k e, -tilt, tilt), k = tilt / ramp_mm
+  (a positive wrist angle slides the object towards -y), and the policy steps towards w*
+  outside a dead band: action 2 when W_p > w* + db, 1 when W_p < w* - db, else 0. As ReLUs:
+  h = relu(k e + tilt), relu(k e - tilt), relu(W_p + 1) (|W_p| < 1), so clip(k e) = h0 - h1 -
+  tilt and d = W_p - w* = h2 - 1 + h0 - h1 - tilt; then z = relu(d - db), relu(-d - db) and
+  logits (0, gain z1, gain z0), whose argmax is 0 (hold) when both are zero.
+  """
+  k = tilt_rad / ramp_mm
+  c, db = tilt_rad, deadband_rad
+  w0 = np.array([[0, 0, 1], [-k, -k, 0], [k, k, 0], [0, 0, 0]], np.float64)
+  b0 = np.array([c, -c, 1.0])
+  w1 = np.array([[1, -1], [-1, 1], [1, -1]], np.float64)
+  b1 = np.array([-(1 + c + db), 1 + c - db])
+  w2 = np.array([[0, 0, gain], [0, gain, 0]], np.float64)
+  b2 = np.zeros(3)
+  meta = {
+    "obs_names": _OBS_NAMES,
+    "obs_units": _OBS_UNITS,
+    "actions": _ACTIONS,
+    "ctrl_dt_s": 0.02,
+    "wrist_step_rad": 0.01,
+    "algo": "hand-built tilt law",
+    "config": {"tilt_rad": tilt_rad, "ramp_mm": ramp_mm, "deadband_rad": db, "gain": gain},
+  }
+  return save_policy(path, [(w0, b0), (w1, b1), (w2, b2)], np.zeros(4), np.ones(4), 0.0, meta)
+
+
+# ---------------------------------------------------------------------------------------------
+# The controller.
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ControllerConfig:
+  """Timing, gains and trial phases of the controller. Times are clock (simulated) seconds."""
+
+  ctrl_dt_s: float = 0.02
+  """Control period (the policy's ``ctrl_dt_s``)."""
+  kp: float = 0.1
+  """PD proportional gain (the paper's 0.1)."""
+  kd: float = 0.0
+  """PD derivative gain in s (the paper gives none)."""
+  max_rate_rad_s: float = 2.0
+  """The PD command moves at most this fast."""
+  hold_s: float = 0.1
+  """Feedback or marker older than this: hold the last safe command (and do not step the policy)."""
+  stop_s: float = 0.5
+  """Feedback or marker older than this: latch STOP."""
+  grip_radius_mm: float = 10.0
+  """Grip once the estimate is this close to the goal (the paper's done condition)."""
+  grip_predict_s: float = 0.0
+  """Grip on the estimate extrapolated this far past its exposure with the estimated velocity
+  (0: the paper's rule, the estimate itself). Latency plus finger closing time compensates
+  both; see docs/DEPLOY_LOOP.md."""
+  grip_s: float = 0.3
+  """Hold the wrist this long after the grip command while the fingers close."""
+  approach_timeout_s: float = 3.0
+  """No grip by then: the trial fails and the wrist returns (the twin's 150 steps)."""
+  return_tol_rad: float = 0.05
+  """The return is done when the wrist is this close to its start angle."""
+  return_timeout_s: float = 1.5
+  """Give up waiting for the return after this long (the trial still counts; ``returned``
+  says whether the wrist got back). With kp = 0.1 the P law settles short of the start under
+  the wrist's gravity load (docs/DEPLOY_LOOP.md), so this timeout usually ends the trial."""
+  stop_linger_s: float = 0.5
+  """After a STOP latches, keep sending STOP this long before the trial ends."""
+  reset_timeout_s: float = 3.0
+  """Give up on a RESET that is not ACKed within this."""
+  reset_retry_s: float = 0.1
+  """Resend an unACKed RESET after this."""
+  clock_offset_s: float | None = 0.0
+  """Robot clock minus controller clock; 0 on one host, None: the receiver's estimate."""
+
+  def __post_init__(self):
+    for name in ("ctrl_dt_s", "max_rate_rad_s", "reset_timeout_s", "reset_retry_s"):
+      if not getattr(self, name) > 0:
+        raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+    if not 0 < self.hold_s < self.stop_s:
+      raise ValueError(f"need 0 < hold_s < stop_s, got {self.hold_s}, {self.stop_s}")
+    for name in ("grip_radius_mm", "grip_s", "approach_timeout_s", "return_tol_rad"):
+      if not getattr(self, name) > 0:
+        raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+    if self.grip_predict_s < 0 or self.return_timeout_s < 0 or self.stop_linger_s < 0:
+      raise ValueError("grip_predict_s, return_timeout_s and stop_linger_s must be >= 0")
+
+
+class Phase:
+  APPROACH = "approach"
+  GRIP = "grip"
+  RETURN = "return"
+  DONE = "done"
+  STOPPED = "stopped"
+
+
+@dataclasses.dataclass
+class TrialSummary:
+  """What a trial did, from the controller's point of view (its estimates, not the truth)."""
+
+  trial: int
+  goal_mm: float
+  seed: int
+  outcome: str
+  """done (gripped and returned), timeout (no grip in time), stopped (STOP latched),
+  no_reset (the robot did not ACK) or refused (the robot refused the RESET)."""
+  success: bool
+  """Gripped, not stopped, and the last estimate within the grip radius of the goal."""
+  gripped: bool
+  final_error_mm: float
+  """|O_p - G_p| of the last estimate (NaN when none)."""
+  overshoot_mm: float
+  """How far the estimate went past the goal, in the direction of travel (>= 0)."""
+  time_to_grip_s: float
+  time_s: float
+  ticks: int
+  hold_ticks: int
+  stop_ticks: int
+  frames: int
+  detected: int
+  returned: bool = False
+  """The wrist came back within ``return_tol_rad`` of its start angle."""
+  final_wrist_rad: float = math.nan
+  stop_reason: str = ""
+
+  def line(self) -> str:
+    tg = f"grip at {self.time_to_grip_s:.2f} s" if self.gripped else "no grip"
+    return (
+      f"trial {self.trial}: {'success' if self.success else 'FAIL'} ({self.outcome}"
+      f"{': ' + self.stop_reason if self.stop_reason else ''}) goal {self.goal_mm:+.1f} mm, "
+      f"final error {self.final_error_mm:.1f} mm, overshoot {self.overshoot_mm:.1f} mm, {tg}, "
+      f"{self.time_s:.2f} s, holds {self.hold_ticks}/{self.ticks} ticks, "
+      f"marker {self.detected}/{self.frames} frames, "
+      f"{'returned' if self.returned else 'not returned'} (wrist {self.final_wrist_rad:+.3f} rad)"
+    )
+
+
+LOG_COLUMNS = (
+  "trial",
+  "tick",
+  "t_s",
+  "phase",
+  "mode",
+  "wrist_rad",
+  "feedback_age_s",
+  "marker_mm",
+  "marker_age_s",
+  "frames",
+  "detected",
+  "frame_latency_s",
+  "goal_mm",
+  "action",
+  "policy_target_rad",
+  "command_rad",
+  "grip",
+  "stop",
+  "sent",
+  "tick_s",
+  "frame_s",
+  "estimate_s",
+  "policy_s",
+  "feedback_accepted",
+  "feedback_dropped",
+)
+"""Per tick: times in clock seconds since the trial began (``t_s``) and ages against the
+tick's time; ``tick_s`` is the tick's own compute time and ``frame_s`` the decoding and
+estimating of the frames that arrived since the previous tick (both wall seconds)."""
+
+
+def command_ok(cmd: protocol.Command) -> bool:
+  """The last check before a COMMAND leaves: finite, in range (what ``protocol`` accepts)."""
+  return cmd.problem() is None
+
+
+class _Marker(NamedTuple):
+  pos_mm: float
+  t_capture: float
+  vel_mm_s: float
+
+
+class _Feedback(NamedTuple):
+  angle_rad: float
+  vel_rad_s: float
+  grip_state: float
+  faults: int
+  t_meas: float
+  seq: int
+
+
+def observation_fn(
+  obs_names: Sequence[str],
+) -> Callable[[float, float, float, float, float], np.ndarray]:
+  """Builds obs from (W_p, O_p, G_p, object velocity, wrist velocity) in the policy's order."""
+  pick: dict[str, Callable[..., float]] = {
+    "wrist_angle_rad": lambda w, o, g, ov, wv: w,
+    "object_pos_mm": lambda w, o, g, ov, wv: o,
+    "goal_pos_mm": lambda w, o, g, ov, wv: g,
+    "distance_mm": lambda w, o, g, ov, wv: abs(o - g),
+    "object_vel_mm_s": lambda w, o, g, ov, wv: ov,
+    "wrist_vel_rad_s": lambda w, o, g, ov, wv: wv,
+  }
+  unknown = [n for n in obs_names if n not in pick]
+  if unknown:
+    raise ValueError(f"the policy observes {unknown}, which the controller cannot provide")
+  fns = [pick[n] for n in obs_names]
+  buf = np.empty(len(fns))
+
+  def obs(w, o, g, ov, wv):
+    for i, f in enumerate(fns):
+      buf[i] = f(w, o, g, ov, wv)
+    return buf
+
+  return obs
+
+
+class Controller:
+  """Runs trials: ``run_trial(goal_mm, seed, trial)`` returns a ``TrialSummary``.
+
+  ``link`` is a ``UdpEndpoint`` whose peer is the robot and whose receiver takes FEEDBACK and
+  ACK; ``camera`` has ``poll() -> Frame | None`` (and ``fileno()`` when frames can be waited
+  for, as with ``UdpFrameSource``: they are then processed as they arrive, not at the next
+  tick). ``log`` receives one dict per tick (keys ``LOG_COLUMNS``).
+  """
+
+  def __init__(
+    self,
+    policy: NumpyPolicy,
+    link_: link.UdpEndpoint,
+    camera: Any,
+    estimator: MarkerEstimator,
+    cfg: ControllerConfig = ControllerConfig(),
+    *,
+    clock: ScaledClock | None = None,
+    log: Callable[[dict], None] | None = None,
+  ):
+    self.policy, self.link, self.camera, self.estimator = policy, link_, camera, estimator
+    self.cfg = cfg
+    self.clock = clock or ScaledClock(1.0)
+    self.log = log
+    self.obs = observation_fn(policy.metadata["obs_names"])
+    self.wrist_step = float(policy.metadata["wrist_step_rad"])
+    self.safety = self._new_safety()
+    self.counts: dict[str, int] = dict.fromkeys(
+      ("commands_sent", "commands_refused", "overruns", "frames", "detected", "bad_frames"), 0
+    )
+    self._fb: _Feedback | None = None
+    self._marker: _Marker | None = None
+    self._min_seq: int | None = None
+    self._min_capture = -math.inf
+    self._acks: list[tuple[protocol.Message, protocol.Ack]] = []
+    self._frame_stats = [0, 0, 0.0, 0.0, math.nan]  # frames, detected, frame_s, estimate_s, latency
+    self._fd = camera.fileno() if hasattr(camera, "fileno") else None
+
+  def _new_safety(self) -> pd.SafetyFilter:
+    """A fresh filter per trial: its latched STOP and remembered angle belong to one trial."""
+    cfg = self.cfg
+    self.pd = pd.PDController(
+      kp=cfg.kp, kd=cfg.kd, dt=cfg.ctrl_dt_s, max_rate_rad_s=cfg.max_rate_rad_s
+    )
+    return pd.SafetyFilter(self.pd, pd.Watchdog(hold_s=cfg.hold_s, stop_s=cfg.stop_s))
+
+  # -- inputs ----------------------------------------------------------------------------------
+
+  def _offset(self) -> float:
+    if self.cfg.clock_offset_s is not None:
+      return self.cfg.clock_offset_s
+    return self.link.receiver.offset_s or 0.0
+
+  def _drain_link(self, timeout_s: float = 0.0) -> None:
+    """Handles what the robot sent (waiting up to ``timeout_s`` clock seconds for it)."""
+    for msg in self.link.recv(self.clock.wall(timeout_s)):
+      body = msg.body
+      if isinstance(body, protocol.Ack):
+        self._acks.append((msg, body))
+      elif isinstance(body, protocol.Feedback):
+        # Feedback sent before the robot's ACK of this trial's RESET belongs to the last trial.
+        if self._min_seq is not None and not protocol.seq_newer(msg.seq, self._min_seq):
+          continue
+        t_meas = msg.t_send - self._offset()
+        if self._fb is None or t_meas >= self._fb.t_meas:
+          self._fb = _Feedback(
+            body.wrist_angle_rad,
+            body.wrist_velocity_rad_s,
+            body.grip_state,
+            int(body.faults),
+            t_meas,
+            msg.seq,
+          )
+
+  def _process_frames(self) -> None:
+    t0 = time.perf_counter()
+    frame = self.camera.poll()
+    if frame is None:
+      return
+    st = self._frame_stats
+    st[0] += 1
+    self.counts["frames"] += 1
+    if frame.t_capture < self._min_capture:
+      st[2] += time.perf_counter() - t0
+      return
+    t1 = time.perf_counter()
+    try:
+      est = self.estimator.estimate(frame.image)
+    except (ValueError, cv2.error):  # a malformed frame (wrong size, dtype) is a frame missed
+      self.counts["bad_frames"] += 1
+      st[2] += time.perf_counter() - t0
+      return
+    t2 = time.perf_counter()
+    st[2] += t2 - t0
+    st[3] += t2 - t1
+    st[4] = self.clock() - frame.t_capture
+    pos = est.position_mm
+    if est.detected and pos is not None and math.isfinite(pos) and abs(pos) < 1000.0:
+      st[1] += 1
+      self.counts["detected"] += 1
+      vel = 0.0
+      prev = self._marker
+      if prev is not None:
+        dt = frame.t_capture - prev.t_capture
+        if 0 < dt <= 4 * self.cfg.hold_s:
+          vel = (pos - prev.pos_mm) / dt
+      self._marker = _Marker(pos, frame.t_capture, vel)
+
+  def _wait_until(self, t: float) -> None:
+    """Sleeps until clock time ``t``, processing camera frames as they arrive."""
+    while True:
+      rest = t - self.clock()
+      if rest <= 0:
+        return
+      if self._fd is None:
+        self.clock.sleep(min(rest, 0.005 * self.clock.factor))
+        continue
+      ready, _, _ = select.select([self._fd], [], [], self.clock.wall(rest))
+      if ready:
+        self._process_frames()
+      else:
+        self.camera.poll()  # renews the subscription
+
+  # -- RESET -----------------------------------------------------------------------------------
+
+  def reset_robot(
+    self, goal_mm: float, seed: int, object_mm: float = 0.0
+  ) -> tuple[str, protocol.Message | None]:
+    """RESET until ACKed; returns ("ok" | "refused" | "no_reset", the ACK message)."""
+    cfg = self.cfg
+    deadline = self.clock() + cfg.reset_timeout_s
+    sent: set[int] = set()
+    self._acks.clear()
+    while self.clock() < deadline:
+      sent.add(self.link.sender.next_seq)
+      self.link.send(protocol.Reset(goal_mm, object_mm, seed))
+      retry = min(self.clock() + cfg.reset_retry_s, deadline)
+      while self.clock() < retry:
+        self._drain_link(retry - self.clock())
+        for msg, ack in self._acks:
+          if ack.acked_type is protocol.MsgType.RESET and ack.acked_seq in sent:
+            return ("ok" if ack.status is protocol.AckStatus.OK else "refused"), msg
+    return "no_reset", None
+
+  # -- one trial -------------------------------------------------------------------------------
+
+  def run_trial(self, goal_mm: float, seed: int = 0, trial: int = 0) -> TrialSummary:
+    cfg, clock = self.cfg, self.clock
+    status, ack = self.reset_robot(goal_mm, seed)
+    t_start = clock()
+    if status != "ok":
+      return TrialSummary(
+        trial, goal_mm, seed, status, False, False, math.nan, 0.0, math.nan, 0.0, 0, 0, 0, 0, 0
+      )
+    # Everything the robot measured before its ACK describes the previous trial.
+    self._min_seq = ack.seq
+    self._min_capture = ack.t_send - self._offset()
+    self._fb, self._marker = None, None
+    self.estimator.reset()
+    self.safety = self._new_safety()
+    self.safety.reset(t_start)
+    self._frame_stats = [0, 0, 0.0, 0.0, math.nan]
+
+    phase, target, grip = Phase.APPROACH, math.nan, 0.0
+    start_rad: float | None = None
+    t_grip = t_phase = math.nan
+    direction = math.nan
+    overshoot, last_pos = 0.0, math.nan
+    ticks = holds = stops = frames = detected = 0
+    stop_reason = ""
+    returned = False
+    t_next = clock()
+    while True:
+      now = clock()
+      w0 = time.perf_counter()
+      if self._fd is None:
+        self._process_frames()
+      self._drain_link()
+      fb, mk = self._fb, self._marker
+      angle = fb.angle_rad if fb is not None else math.nan
+      t_fb = fb.t_meas if fb is not None else None
+      t_mk = mk.t_capture if mk is not None else None
+      fb_age = now - t_fb if t_fb is not None else math.inf
+      mk_age = now - t_mk if t_mk is not None else math.inf
+      fresh_fb = fb_age <= cfg.hold_s and fb is not None and fb.faults == 0
+      fresh = fresh_fb and mk_age <= cfg.hold_s
+      if start_rad is None and fresh_fb:
+        start_rad = float(np.clip(angle, -self.pd.limit_rad, self.pd.limit_rad))
+        target = start_rad
+      if mk is not None:
+        last_pos = mk.pos_mm
+        if math.isnan(direction):
+          direction = 1.0 if goal_mm >= mk.pos_mm else -1.0
+        overshoot = max(overshoot, direction * (mk.pos_mm - goal_mm))
+
+      action, t_pol = -1, 0.0
+      if self.safety.mode is pd.Mode.STOP and phase != Phase.STOPPED:
+        phase, t_phase = Phase.STOPPED, now
+        stop_reason = self.safety.watchdog.stop_reason or ""
+      elif phase == Phase.APPROACH:
+        if fresh and start_rad is not None:
+          predicted = mk.pos_mm + mk.vel_mm_s * cfg.grip_predict_s
+          if abs(predicted - goal_mm) <= cfg.grip_radius_mm:
+            phase, grip, t_grip, t_phase = Phase.GRIP, 1.0, now, now
+            target = float(np.clip(angle, -self.pd.limit_rad, self.pd.limit_rad))
+          else:
+            p0 = time.perf_counter()
+            action = int(
+              self.policy.act(self.obs(angle, mk.pos_mm, goal_mm, mk.vel_mm_s, fb.vel_rad_s))
+            )
+            t_pol = time.perf_counter() - p0
+            sign = (0.0, 1.0, -1.0)[action]
+            target = float(np.clip(target + sign * self.wrist_step, -0.88, 0.88))
+        if phase == Phase.APPROACH and now - t_start > cfg.approach_timeout_s:
+          phase, t_phase = Phase.RETURN, now
+          target = start_rad if start_rad is not None else target
+      elif phase == Phase.GRIP and now - t_phase >= cfg.grip_s:
+        phase, t_phase, target = Phase.RETURN, now, start_rad
+      elif phase == Phase.RETURN:
+        returned = fresh_fb and abs(angle - start_rad) <= cfg.return_tol_rad
+        if returned or now - t_phase > cfg.return_timeout_s:
+          phase = Phase.DONE
+
+      safe = self.safety.step(
+        now,
+        target_rad=target,
+        grip=grip,
+        angle_rad=angle,
+        t_feedback=t_fb,
+        t_marker=t_mk,
+        fault=fb is not None and fb.faults != 0,
+      )
+      cmd = safe.to_command()
+      sent = False
+      if cmd is not None:
+        if command_ok(cmd):
+          sent = self.link.send(cmd)
+          self.counts["commands_sent"] += sent
+        else:  # unreachable through SafetyFilter; kept so that nothing else can slip through
+          self.counts["commands_refused"] += 1
+      ticks += 1
+      holds += safe.mode is pd.Mode.HOLD
+      stops += safe.mode is pd.Mode.STOP
+      st = self._frame_stats
+      frames += st[0]
+      detected += st[1]
+      if self.log is not None:
+        self.log(
+          {
+            "trial": trial,
+            "tick": ticks,
+            "t_s": now - t_start,
+            "phase": phase,
+            "mode": safe.mode.value,
+            "wrist_rad": angle,
+            "feedback_age_s": fb_age,
+            "marker_mm": mk.pos_mm if mk is not None else math.nan,
+            "marker_age_s": mk_age,
+            "frames": st[0],
+            "detected": st[1],
+            "frame_latency_s": st[4],
+            "goal_mm": goal_mm,
+            "action": action,
+            "policy_target_rad": target,
+            "command_rad": cmd.wrist_target_rad if cmd is not None else math.nan,
+            "grip": cmd.grip if cmd is not None else math.nan,
+            "stop": int(cmd.stop) if cmd is not None else 0,
+            "sent": int(sent),
+            "tick_s": time.perf_counter() - w0,
+            "frame_s": st[2],
+            "estimate_s": st[3],
+            "policy_s": t_pol,
+            "feedback_accepted": self.link.receiver.counts["accepted"],
+            "feedback_dropped": self.link.receiver.dropped,
+          }
+        )
+      self._frame_stats = [0, 0, 0.0, 0.0, math.nan]
+      if phase == Phase.DONE or (phase == Phase.STOPPED and now - t_phase >= cfg.stop_linger_s):
+        break
+      t_next += cfg.ctrl_dt_s
+      if clock() > t_next + cfg.ctrl_dt_s:  # fell more than a period behind: skip, do not burst
+        self.counts["overruns"] += 1
+        t_next = clock()
+      self._wait_until(t_next)
+
+    stopped = phase == Phase.STOPPED
+    final = abs(last_pos - goal_mm) if not math.isnan(last_pos) else math.nan
+    gripped = not math.isnan(t_grip)
+    outcome = "stopped" if stopped else ("done" if gripped else "timeout")
+    return TrialSummary(
+      trial=trial,
+      goal_mm=goal_mm,
+      seed=seed,
+      outcome=outcome,
+      success=gripped and not stopped and final <= cfg.grip_radius_mm,
+      gripped=gripped,
+      final_error_mm=final,
+      overshoot_mm=overshoot,
+      time_to_grip_s=t_grip - t_start if gripped else math.nan,
+      time_s=clock() - t_start,
+      ticks=ticks,
+      hold_ticks=holds,
+      stop_ticks=stops,
+      frames=frames,
+      detected=detected,
+      returned=returned,
+      final_wrist_rad=angle,
+      stop_reason=stop_reason,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI.
+
+
+class CsvLog:
+  """Writes ``LOG_COLUMNS`` rows; floats with 6 significant digits."""
+
+  def __init__(self, path: str | os.PathLike):
+    self._f = open(path, "w", newline="")  # noqa: SIM115 - closed by close()
+    self._w = csv.DictWriter(self._f, LOG_COLUMNS)
+    self._w.writeheader()
+
+  def __call__(self, row: dict) -> None:
+    self._w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+  def flush(self) -> None:
+    self._f.flush()
+
+  def close(self) -> None:
+    self._f.close()
+
+
+def random_goals(n: int, seed: int, lo: float = 30.0, hi: float = 50.0) -> list[float]:
+  """``n`` goals uniform in [-hi, -lo] U [lo, hi] mm (the twin's goal distribution)."""
+  rng = np.random.default_rng(seed)
+  side = np.where(rng.uniform(size=n) < 0.5, -1.0, 1.0)
+  return [float(g) for g in side * rng.uniform(lo, hi, size=n)]
+
+
+def _impairments(args) -> link.Impairments | None:
+  imp = link.Impairments(
+    loss=args.loss,
+    duplicate=args.duplicate,
+    reorder=args.reorder,
+    corrupt=args.corrupt,
+    truncate=args.truncate,
+  )
+  return None if imp == link.Impairments() else imp
+
+
+def add_impairment_args(p: argparse.ArgumentParser) -> None:
+  """--loss --duplicate --reorder --corrupt --truncate (probabilities on this side's sends)."""
+  for name in ("loss", "duplicate", "reorder", "corrupt", "truncate"):
+    p.add_argument(
+      f"--{name}", type=float, default=0.0, help=f"{name} probability of each datagram sent"
+    )
+  p.add_argument("--impair-seed", type=int, default=0, help="seed of the impairments")
+
+
+def build_parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(
+    prog="python -m regrasp_mjx.deploy.run", description=__doc__.split("\n")[0]
+  )
+  p.add_argument("--policy", required=True, help="exported policy .npz")
+  p.add_argument("--robot", required=True, help="HOST:PORT of the robot (or simrobot)")
+  p.add_argument("--camera", required=True, help="udp:HOST:PORT or a camera.open_source spec")
+  p.add_argument("--calibration", required=True, help="camera.json (intrinsics)")
+  p.add_argument("--marker", help="marker setup JSON (default: the simulated robot's scene)")
+  p.add_argument("--trials", type=int, default=1)
+  p.add_argument("--goals", help="comma-separated goals in mm (default: random, seeded)")
+  p.add_argument("--seed", type=int, default=0, help="seed of the goals and the robot's trials")
+  p.add_argument("--log", help="CSV of every control tick")
+  p.add_argument("--summary", help="JSON lines, one per trial")
+  d = ControllerConfig()
+  p.add_argument("--kp", type=float, default=d.kp)
+  p.add_argument("--kd", type=float, default=d.kd)
+  p.add_argument("--max-rate", type=float, default=d.max_rate_rad_s, help="rad/s")
+  p.add_argument("--hold-s", type=float, default=d.hold_s)
+  p.add_argument("--stop-s", type=float, default=d.stop_s)
+  p.add_argument("--grip-predict-s", type=float, default=d.grip_predict_s)
+  p.add_argument("--grip-s", type=float, default=d.grip_s)
+  p.add_argument("--approach-timeout-s", type=float, default=d.approach_timeout_s)
+  p.add_argument("--return-timeout-s", type=float, default=d.return_timeout_s)
+  p.add_argument("--return-tol-rad", type=float, default=d.return_tol_rad)
+  p.add_argument(
+    "--clock-offset-s",
+    default="0",
+    help="robot minus controller clock, s; 0 on one host (default), 'auto' to estimate",
+  )
+  p.add_argument("--realtime-factor", type=float, default=1.0, help="must match the robot's")
+  p.add_argument("--camera-fps", type=float, default=30.0, help="pace of file camera sources")
+  p.add_argument(
+    "--reset-after-stop",
+    action="store_true",
+    help="after a STOP, reset the latch and go on with the next trial (default: end the run)",
+  )
+  add_impairment_args(p)
+  return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  args = build_parser().parse_args(argv)
+  cv2.setNumThreads(1)
+  clock = ScaledClock(args.realtime_factor)
+  try:
+    policy = load_policy(args.policy)
+    calib = CameraCalibration.load(args.calibration)
+    if args.marker:
+      setup = MarkerSetup.load(args.marker)
+    else:
+      from regrasp_mjx.deploy.synthetic import HandScene
+
+      setup = MarkerSetup.from_scene(HandScene())
+    offset = None if args.clock_offset_s == "auto" else float(args.clock_offset_s)
+    cfg = ControllerConfig(
+      ctrl_dt_s=float(policy.metadata["ctrl_dt_s"]),
+      kp=args.kp,
+      kd=args.kd,
+      max_rate_rad_s=args.max_rate,
+      hold_s=args.hold_s,
+      stop_s=args.stop_s,
+      grip_predict_s=args.grip_predict_s,
+      grip_s=args.grip_s,
+      approach_timeout_s=args.approach_timeout_s,
+      return_timeout_s=args.return_timeout_s,
+      return_tol_rad=args.return_tol_rad,
+      clock_offset_s=offset,
+    )
+    robot = parse_address(args.robot)
+    goals = (
+      [float(g) for g in args.goals.split(",")]
+      if args.goals
+      else random_goals(args.trials, args.seed)
+    )
+    if len(goals) < args.trials:
+      raise ValueError(f"--goals lists {len(goals)} goals for {args.trials} trials")
+    estimator = setup.estimator(calib)
+    imp = _impairments(args)
+  except (ValueError, OSError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+
+  wrap = None if imp is None else (lambda s: link.LossySocket(s, imp, args.impair_seed, clock))
+  receiver = protocol.Receiver(
+    cfg.hold_s,
+    types=[protocol.MsgType.FEEDBACK, protocol.MsgType.ACK],
+    clock_offset_s=offset,
+    clock=clock,
+  )
+  log = CsvLog(args.log) if args.log else None
+  summary = open(args.summary, "w") if args.summary else None  # noqa: SIM115
+  cam = open_camera(args.camera, clock=clock, fps=args.camera_fps)
+  code = 0
+  try:
+    with link.UdpEndpoint(peer=robot, receiver=receiver, wrap=wrap, clock=clock) as ep:
+      ctrl = Controller(policy, ep, cam, estimator, cfg, clock=clock, log=log)
+      results = []
+      for i in range(args.trials):
+        s = ctrl.run_trial(goals[i], seed=args.seed * 100003 + i, trial=i)
+        results.append(s)
+        print(s.line(), flush=True)
+        if summary is not None:
+          summary.write(json.dumps(dataclasses.asdict(s)) + "\n")
+          summary.flush()
+        if log is not None:
+          log.flush()
+        if s.outcome == "no_reset":
+          print("error: the robot does not answer RESET", file=sys.stderr)
+          code = 4
+          break
+        if s.outcome == "stopped" and not args.reset_after_stop:
+          print(f"stopped ({s.stop_reason}); rerun or pass --reset-after-stop", file=sys.stderr)
+          code = 3
+          break
+      ok = sum(r.success for r in results)
+      print(
+        f"success {ok}/{len(results)}; commands sent {ctrl.counts['commands_sent']}, "
+        f"feedback accepted {ep.receiver.counts['accepted']}, dropped {ep.receiver.dropped}, "
+        f"overruns {ctrl.counts['overruns']}",
+        flush=True,
+      )
+  finally:
+    cam.close()
+    if log is not None:
+      log.close()
+    if summary is not None:
+      summary.close()
+  return code
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,614 @@
+"""The simulated robot: the MuJoCo C twin behind the UDP protocol, with a synthetic camera.
+
+``python -m regrasp_mjx.deploy.simrobot --port PORT [--camera-port CPORT] [--object cuboid]
+[--camera-fps 30] [--camera-latency-ms 30] [--loss 0] [--duplicate 0] [--reorder 0] [--seed 0]
+[--realtime-factor 1] [--write-setup DIR] [--trial-log truth.csv]`` binds 127.0.0.1 (ports 0
+pick free ones; the line ``simrobot: link HOST:PORT camera HOST:CPORT`` on stdout names them)
+and serves until SIGINT/SIGTERM or ``--duration-s``.
+
+What it does, on the clock ``run.ScaledClock(--realtime-factor)``:
+
+- **Physics** runs in the twin's 2 ms substeps and is advanced to whatever time something needs
+  the state (a control tick, a camera exposure), so it tracks the clock exactly.
+- **Control ticks** every ``ctrl_dt`` (20 ms): the newest accepted COMMAND (or GLOVE) sets the
+  wrist servo target and the grip; a FEEDBACK (wrist angle, velocity, grip closure, faults)
+  stamped with the tick's time goes to the controller. STOP brakes the wrist where it is for as
+  long as the commands carry it. With no valid COMMAND for ``command_timeout_s`` after the
+  first of a trial, the robot holds the wrist and reports ``COMM_TIMEOUT``.
+- **Grip**: the twin grips by itself within 10 mm of its goal; a robot grips when told. So the
+  robot steps the twin's model directly (``RegraspSim`` for the model, randomization and
+  reset; ``mdp.finger_target`` for the finger ramp, driven by the COMMAND's grip >= 0.5) and
+  never calls ``RegraspSim.step``.
+- **RESET** (goal, object position, seed) starts a trial: the seed reseeds the twin (friction
+  and mass are drawn from ``--friction``/``--mass-g`` ranges), the object is put at
+  ``object_mm`` (NaN: the palm centre), and an ACK answers. Goals beyond ``max_goal_mm`` and
+  objects beyond ``max_object_mm`` are REFUSED.
+- **Camera**: exposures at ``camera_fps``, each rendered (``synthetic.HandScene`` with the
+  object at its simulated position; the camera is fixed to the hand) and JPEG-encoded at once,
+  then sent ``camera_latency`` after the exposure to every subscribed client (the stream format
+  is in ``run.py``). Pixel noise comes from a bank of pre-drawn noise images at random offsets
+  (drawing 300k Gaussians per frame would cost more than the rendering).
+- **Impairments**: ``--loss`` etc. impair everything the robot sends on the link (FEEDBACK,
+  ACK) through ``link.LossySocket``; ``--frame-loss`` drops camera datagrams.
+- **Truth**: each trial's true outcome (object position at the grip command and at the end,
+  overshoot, success = gripped and within the grip radius at the end) goes to ``--trial-log``.
+
+Test hooks (attributes a test may flip while ``serve`` runs on a thread): ``feedback_enabled``
+(False: the robot goes silent), ``marker_visible`` (False: frames without the marker).
+Imports numpy, OpenCV, mujoco and the standard library only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import dataclasses
+import math
+import pathlib
+import select
+import signal
+import socket
+import sys
+import threading
+from collections.abc import Callable, Sequence
+
+import cv2
+import mujoco
+import numpy as np
+
+from regrasp_mjx import mdp
+from regrasp_mjx.config import EnvConfig
+from regrasp_mjx.deploy import link, protocol, run
+from regrasp_mjx.deploy import synthetic as S
+from regrasp_mjx.deploy.calibrate import CameraCalibration
+from regrasp_mjx.sim import RegraspSim
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SimRobotConfig:
+  """The simulated robot and its camera. Times are clock (simulated) seconds."""
+
+  object: str = "cuboid"
+  """Object asset."""
+  friction_range: tuple[float, float] | None = None
+  """Object-palm friction drawn per trial; None: nominal."""
+  mass_range_g: tuple[float, float] | None = None
+  """Object mass drawn per trial; None: nominal."""
+  grip_latency_s: float = 0.0
+  """Delay between the grip command and the fingers starting to close."""
+  camera_fps: float = 30.0
+  camera_latency_s: float = 0.03
+  """Exposure to the frame leaving the robot (rendering happens inside it when it fits)."""
+  jpeg_quality: int = 85
+  noise_sigma: float = 2.5
+  """Pixel noise of the synthetic camera (grey levels)."""
+  blur_sigma_px: float = 0.9
+  command_timeout_s: float = 0.5
+  """No valid COMMAND for this long after the first of a trial: hold and report COMM_TIMEOUT."""
+  command_max_age_s: float = 0.1
+  """COMMANDs older than this on arrival are dropped as stale."""
+  max_goal_mm: float = 80.0
+  """RESETs with a goal farther from the palm centre are refused."""
+  max_object_mm: float = 60.0
+  """RESETs placing the object farther than this are refused."""
+  clock_offset_s: float | None = 0.0
+  """Controller clock minus robot clock for the age of COMMANDs; 0 on one host, None: estimate."""
+
+  def __post_init__(self):
+    if not (self.camera_fps > 0 and self.camera_latency_s >= 0):
+      raise ValueError(
+        f"need camera_fps > 0 and camera_latency_s >= 0, got {self.camera_fps}, "
+        f"{self.camera_latency_s}"
+      )
+    if not 1 <= self.jpeg_quality <= 100:
+      raise ValueError(f"jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
+    if not (self.command_max_age_s > 0 and self.command_timeout_s > 0):
+      raise ValueError("command_max_age_s and command_timeout_s must be > 0")
+
+
+class Renderer:
+  """The hand camera: noiseless ``synthetic`` frames plus noise from a pre-drawn bank."""
+
+  _PAD = 64
+
+  def __init__(
+    self,
+    scene: S.HandScene,
+    camera: CameraCalibration,
+    *,
+    noise_sigma: float = 2.5,
+    blur_sigma_px: float = 0.9,
+    seed: int = 0,
+    bank: int = 4,
+  ):
+    self.scene, self.camera = scene, camera
+    self.imaging = S.Imaging(noise_sigma=0.0, blur_sigma_px=blur_sigma_px, supersample=1)
+    self._rng = np.random.default_rng(seed)
+    w, h = camera.image_size
+    self._size = (w, h)
+    if noise_sigma > 0:
+      n = np.rint(self._rng.normal(0.0, noise_sigma, (bank, h + self._PAD, w + self._PAD)))
+      # Saturating uint8 add and subtract of the two halves add signed noise without a cast.
+      self._pos = np.clip(n, 0, 255).astype(np.uint8)
+      self._neg = np.clip(-n, 0, 255).astype(np.uint8)
+    else:
+      self._pos = self._neg = None
+    self.render(0.0)  # the first frame builds the distortion map (~0.1 s): not mid-trial
+
+  def render(self, object_mm: float, marker: bool = True) -> np.ndarray:
+    """A frame with the object at ``object_mm``; past the palm's end it has fallen off (and
+    would reach behind the camera), so only the palm is drawn."""
+    plates, _ = self.scene.plates(object_mm if math.isfinite(object_mm) else 0.0)
+    on_palm = math.isfinite(object_mm) and abs(object_mm) <= self.scene.palm_mm[1] / 2
+    if not on_palm:
+      plates = plates[:1]  # the palm is listed first
+    elif not marker:
+      plates = plates[:-1]  # and the object marker last
+    img = S.render(self.camera, plates, self.imaging)
+    if self._pos is not None:
+      w, h = self._size
+      k = int(self._rng.integers(len(self._pos)))
+      x, y = (int(v) for v in self._rng.integers(self._PAD, size=2))
+      cv2.add(img, self._pos[k, y : y + h, x : x + w], dst=img)
+      cv2.subtract(img, self._neg[k, y : y + h, x : x + w], dst=img)
+    return img
+
+
+@dataclasses.dataclass
+class TrialTruth:
+  """The true outcome of one trial (what the controller's estimates are judged against)."""
+
+  trial: int
+  seed: int
+  goal_mm: float
+  friction: float
+  mass_g: float
+  gripped: bool = False
+  t_grip_s: float = math.nan
+  object_at_grip_mm: float = math.nan
+  final_mm: float = math.nan
+  final_error_mm: float = math.nan
+  overshoot_mm: float = 0.0
+  success: bool = False
+  duration_s: float = 0.0
+
+
+TRUTH_COLUMNS = tuple(f.name for f in dataclasses.fields(TrialTruth))
+
+
+class SimRobot:
+  """The twin, a protocol endpoint, a camera server; ``serve`` runs them on the clock."""
+
+  def __init__(
+    self,
+    cfg: SimRobotConfig = SimRobotConfig(),
+    *,
+    bind: link.Address = (link.LOOPBACK, 0),
+    camera_bind: link.Address | None = (link.LOOPBACK, 0),
+    clock: run.ScaledClock | None = None,
+    seed: int = 0,
+    impairments: link.Impairments | None = None,
+    frame_loss: float = 0.0,
+    scene: S.HandScene | None = None,
+    camera: CameraCalibration | None = None,
+    on_trial: Callable[[TrialTruth], None] | None = None,
+  ):
+    self.cfg = cfg
+    self.clock = clock or run.ScaledClock(1.0)
+    self.env_cfg = EnvConfig(
+      object=cfg.object,
+      friction_range=cfg.friction_range,
+      mass_range_g=cfg.mass_range_g,
+      grip_latency_s=cfg.grip_latency_s,
+    )
+    self.sim = RegraspSim(self.env_cfg, seed)
+    self.scene = scene or S.HandScene()
+    self.camera = camera or S.realsense_like_camera()
+    self.renderer = Renderer(
+      self.scene,
+      self.camera,
+      noise_sigma=cfg.noise_sigma,
+      blur_sigma_px=cfg.blur_sigma_px,
+      seed=seed + 1,
+    )
+    clk = self.clock
+    wrap = None if impairments is None else (lambda s: link.LossySocket(s, impairments, seed, clk))
+    receiver = protocol.Receiver(
+      cfg.command_max_age_s,
+      types=[protocol.MsgType.COMMAND, protocol.MsgType.RESET, protocol.MsgType.GLOVE],
+      clock_offset_s=cfg.clock_offset_s,
+      clock=clk,
+    )
+    self.link = link.UdpEndpoint(bind, receiver=receiver, wrap=wrap, clock=clk)
+    self._cam: socket.socket | None = None
+    if camera_bind is not None:
+      self._cam = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+      self._cam.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+      self._cam.bind(camera_bind)
+      self._cam.setblocking(False)
+    self._frame_rng = np.random.default_rng(seed + 2)
+    self.frame_loss = frame_loss
+    self.on_trial = on_trial
+    self.feedback_enabled = True
+    self.marker_visible = True
+    self.counts: dict[str, int] = dict.fromkeys(
+      (
+        "ticks",
+        "feedback_sent",
+        "frames_rendered",
+        "frames_sent",
+        "frames_lost",
+        "frames_skipped",
+        "tick_overruns",
+        "resets",
+        "refused",
+        "comm_timeouts",
+        "render_errors",
+      ),
+      0,
+    )
+    self.trials: list[TrialTruth] = []
+    self._subscribers: dict[link.Address, float] = {}
+    self._pending_frames: collections.deque = collections.deque()
+    self._stop = threading.Event()
+    now = self.clock()
+    self._t_phys = now
+    self._next_tick = now + self.env_cfg.ctrl_dt
+    self._next_frame = now
+    self._frame_seq = 0
+    self._trial: TrialTruth | None = None
+    self._last_reset: protocol.Reset | None = None
+    self._trial_t0 = now
+    self._start_mm = 0.0
+    self._reset_state()
+
+  # -- addresses -------------------------------------------------------------------------------
+
+  @property
+  def address(self) -> link.Address:
+    return self.link.address
+
+  @property
+  def camera_address(self) -> link.Address | None:
+    return None if self._cam is None else self._cam.getsockname()
+
+  # -- state -----------------------------------------------------------------------------------
+
+  def _reset_state(self) -> None:
+    self._target = self.sim.wrist_rad
+    self._grip = False
+    self._grip_steps = 0
+    self._braking: float | None = None  # the angle a STOP holds, while STOP is commanded
+    self._command: protocol.Command | protocol.Glove | None = None
+    self._t_command = -math.inf
+    self._armed = False  # a COMMAND has arrived since the last RESET
+    self._timed_out = False
+
+  def _advance_to(self, t: float) -> None:
+    """Steps the physics in 2 ms substeps up to clock time ``t`` (never backwards)."""
+    dt = self.env_cfg.sim_dt
+    n = int((t - self._t_phys) / dt + 1e-9)
+    if n > 0:
+      mujoco.mj_step(self.sim.m, self.sim.d, nstep=n)
+      self._t_phys += n * dt
+
+  def _finite(self) -> bool:
+    d = self.sim.d
+    return bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all())
+
+  # -- messages --------------------------------------------------------------------------------
+
+  def _receive(self, now: float) -> None:
+    for msg in self.link.recv(0.0):
+      body = msg.body
+      if isinstance(body, protocol.Reset):
+        self._on_reset(msg, now)
+      elif isinstance(body, protocol.Command | protocol.Glove):
+        self._command, self._t_command, self._armed = body, now, True
+    if self._cam is not None:
+      for _ in range(64):
+        try:
+          data, src = self._cam.recvfrom(64)
+        except (BlockingIOError, InterruptedError):
+          break
+        except OSError:
+          continue
+        if data == run.SUBSCRIBE:
+          self._subscribers[src] = now
+
+  def _on_reset(self, msg: protocol.Message, now: float) -> None:
+    body, cfg = msg.body, self.cfg
+    obj = body.object_mm
+    far = not math.isnan(obj) and abs(obj) > cfg.max_object_mm
+    if abs(body.goal_mm) > cfg.max_goal_mm or far:
+      self.counts["refused"] += 1
+      self.link.send(protocol.Ack(protocol.MsgType.RESET, msg.seq, protocol.AckStatus.REFUSED))
+      return
+    last = self._last_reset
+    if self._trial is not None and not self._armed and last is not None and body.same_as(last):
+      # A resend whose ACK was lost: no COMMAND has run since, so the trial is as it began.
+      self.link.send(protocol.Ack(protocol.MsgType.RESET, msg.seq))
+      return
+    self._last_reset = body
+    self._finish_trial(now)
+    sim = self.sim
+    sim.rng = np.random.default_rng(body.seed)
+    sim.reset(goal_mm=body.goal_mm)
+    if not math.isnan(obj):
+      sim.d.qpos[sim.ids.object_y_qpos] = obj / 1000.0
+      mujoco.mj_forward(sim.m, sim.d)
+    self._reset_state()
+    self._t_phys = now
+    self._next_tick = now + self.env_cfg.ctrl_dt
+    self._trial = TrialTruth(
+      trial=self.counts["resets"],
+      seed=body.seed,
+      goal_mm=body.goal_mm,
+      friction=sim.friction,
+      mass_g=sim.mass_g,
+    )
+    self._trial_t0 = now
+    self._start_mm = sim.object_mm
+    self.counts["resets"] += 1
+    self.link.send(protocol.Ack(protocol.MsgType.RESET, msg.seq))
+
+  def _finish_trial(self, now: float) -> None:
+    tr = self._trial
+    if tr is None:
+      return
+    self._advance_to(now)
+    tr.final_mm = self.sim.object_mm if self._finite() else math.nan
+    tr.final_error_mm = abs(tr.final_mm - tr.goal_mm)
+    tr.success = tr.gripped and tr.final_error_mm <= self.env_cfg.grip_radius_mm
+    tr.duration_s = now - self._trial_t0
+    self.trials.append(tr)
+    self._trial = None
+    if self.on_trial is not None:
+      self.on_trial(tr)
+
+  # -- control tick ----------------------------------------------------------------------------
+
+  def _tick(self, t: float) -> None:
+    self._advance_to(t)
+    sim, cfg, ecfg = self.sim, self.cfg, self.env_cfg
+    self.counts["ticks"] += 1
+    finite = self._finite()
+    angle = sim.wrist_rad if finite else 0.0
+    timed_out = self._armed and t - self._t_command > cfg.command_timeout_s
+    if timed_out and not self._timed_out:
+      self.counts["comm_timeouts"] += 1
+      self._target = angle  # hold where it is
+    self._timed_out = timed_out
+    cmd = self._command
+    if cmd is not None and not timed_out:
+      stop = isinstance(cmd, protocol.Command) and cmd.stop
+      if stop:
+        if self._braking is None:
+          self._braking = angle
+        self._target = self._braking
+      else:
+        self._braking = None
+        self._target = float(np.clip(cmd.wrist_target_rad, -0.88, 0.88))
+      self._grip = cmd.grip >= 0.5
+    finger = float(mdp.finger_target(self._grip, self._grip_steps, ecfg))
+    self._grip_steps = self._grip_steps + 1 if self._grip else 0
+    sim.d.ctrl[sim.ids.wrist_act] = self._target
+    sim.d.ctrl[sim.ids.finger_act] = finger
+    tr = self._trial
+    if tr is not None and finite:
+      obj = sim.object_mm
+      direction = 1.0 if tr.goal_mm >= self._start_mm else -1.0
+      tr.overshoot_mm = max(tr.overshoot_mm, direction * (obj - tr.goal_mm))
+      if self._grip and not tr.gripped:
+        tr.gripped, tr.t_grip_s, tr.object_at_grip_mm = True, t - self._trial_t0, obj
+    if not self.feedback_enabled or self.link.peer is None:
+      return
+    faults = protocol.Fault(0)
+    vel = float(sim.d.qvel[sim.ids.wrist_dof]) if finite else 0.0
+    if not finite or abs(vel) > protocol.WRIST_VELOCITY_LIMIT_RAD_S:
+      faults |= protocol.Fault.SENSOR
+      vel = float(np.clip(vel, -protocol.WRIST_VELOCITY_LIMIT_RAD_S, 50.0))
+    if timed_out:
+      faults |= protocol.Fault.COMM_TIMEOUT
+    grip_state = float(np.clip(finger / mdp.FINGER_CLOSED, 0.0, 1.0))
+    data = self.link.sender.pack(protocol.Feedback(angle, vel, grip_state, faults), t_send=t)
+    self.counts["feedback_sent"] += self.link.send_bytes(data)
+
+  # -- camera ----------------------------------------------------------------------------------
+
+  def _expose(self, t: float, now: float) -> None:
+    fresh = {a: ts for a, ts in self._subscribers.items() if now - ts <= run.SUBSCRIPTION_S}
+    self._subscribers = fresh
+    if not fresh or self._cam is None:
+      return
+    self._advance_to(t)
+    y = self.sim.object_mm if self._finite() else math.nan
+    try:
+      img = self.renderer.render(y, marker=self.marker_visible)
+    except (ValueError, cv2.error):  # a frame lost, as a camera loses one; the loop goes on
+      self.counts["render_errors"] += 1
+      return
+    body = run.encode_frame(img, self._frame_seq, t, self.cfg.jpeg_quality)
+    self._frame_seq += 1
+    self.counts["frames_rendered"] += 1
+    self._pending_frames.append((t + self.cfg.camera_latency_s, body))
+
+  def _deliver_frames(self, now: float) -> None:
+    while self._pending_frames and self._pending_frames[0][0] <= now:
+      _, body = self._pending_frames.popleft()
+      data = run.stamp_frame(body, now)
+      for addr in self._subscribers:
+        if self.frame_loss and self._frame_rng.random() < self.frame_loss:
+          self.counts["frames_lost"] += 1
+          continue
+        try:
+          self._cam.sendto(data, addr)
+          self.counts["frames_sent"] += 1
+        except OSError:
+          self.counts["frames_lost"] += 1
+
+  # -- the loop --------------------------------------------------------------------------------
+
+  def stop(self) -> None:
+    """Makes ``serve`` return (from another thread or a signal handler)."""
+    self._stop.set()
+
+  def serve(self, duration_s: float | None = None) -> None:
+    """Runs until ``stop()`` or ``duration_s`` clock seconds; then records the open trial."""
+    clock, dt = self.clock, self.env_cfg.ctrl_dt
+    period = 1.0 / self.cfg.camera_fps
+    now = clock()
+    t_end = math.inf if duration_s is None else now + duration_s
+    self._next_tick = max(self._next_tick, now)
+    self._next_frame = max(self._next_frame, now)
+    fds = [self.link.socket] + ([self._cam] if self._cam is not None else [])
+    pump = getattr(self.link.socket, "pump", None)
+    while not self._stop.is_set() and now < t_end:
+      self._receive(now)
+      # Ticks and exposures in time order, so each sees the physics at its own time.
+      while min(self._next_tick, self._next_frame) <= now:
+        if self._next_tick <= self._next_frame:
+          self._tick(self._next_tick)
+          self._next_tick += dt
+          if now - self._next_tick > 5 * dt:  # far behind (CPU starved): skip, do not burst
+            self.counts["tick_overruns"] += 1
+            self._next_tick = now
+        else:
+          self._expose(self._next_frame, now)
+          self._next_frame += period
+          if now - self._next_frame > period:
+            self.counts["frames_skipped"] += 1
+            self._next_frame = now + period
+      self._deliver_frames(clock())
+      if pump is not None:
+        pump()
+      due = min(self._next_tick, self._next_frame, t_end)
+      if self._pending_frames:
+        due = min(due, self._pending_frames[0][0])
+      rest = due - clock()
+      if rest > 0:
+        select.select(fds, [], [], clock.wall(rest))
+      now = clock()
+    self._finish_trial(clock())
+
+  def close(self) -> None:
+    self.link.close()
+    if self._cam is not None:
+      self._cam.close()
+
+  def __enter__(self) -> SimRobot:
+    return self
+
+  def __exit__(self, *exc) -> None:
+    self.close()
+
+
+def write_setup(
+  directory: str | pathlib.Path, robot: SimRobot
+) -> tuple[pathlib.Path, pathlib.Path]:
+  """Writes ``camera.json`` (intrinsics) and ``marker.json`` (``run.MarkerSetup``) for it."""
+  d = pathlib.Path(directory)
+  d.mkdir(parents=True, exist_ok=True)
+  cam = robot.camera.save(d / "camera.json")
+  marker = run.MarkerSetup.from_scene(robot.scene).save(d / "marker.json")
+  return cam, marker
+
+
+def _range(text: str | None) -> tuple[float, float] | None:
+  if text is None:
+    return None
+  parts = [float(v) for v in text.split(",")]
+  if len(parts) == 1:
+    parts *= 2
+  if len(parts) != 2:
+    raise ValueError(f"expected LO,HI or one value, got {text!r}")
+  return parts[0], parts[1]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  p = argparse.ArgumentParser(
+    prog="python -m regrasp_mjx.deploy.simrobot", description=__doc__.split("\n")[0]
+  )
+  p.add_argument("--host", default=link.LOOPBACK, help="bind address (default 127.0.0.1)")
+  p.add_argument("--port", type=int, default=0, help="protocol port (0: any free one)")
+  p.add_argument("--camera-port", type=int, default=0, help="frame stream port (0: any)")
+  p.add_argument("--object", default="cuboid")
+  p.add_argument("--friction", help="LO,HI per-trial friction range (default nominal)")
+  p.add_argument("--mass-g", help="LO,HI per-trial mass range in g (default nominal)")
+  p.add_argument("--grip-latency-s", type=float, default=0.0)
+  p.add_argument("--camera-fps", type=float, default=30.0)
+  p.add_argument("--camera-latency-ms", type=float, default=30.0)
+  p.add_argument("--jpeg-quality", type=int, default=85)
+  p.add_argument("--noise-sigma", type=float, default=2.5)
+  p.add_argument("--command-timeout-s", type=float, default=0.5)
+  p.add_argument("--frame-loss", type=float, default=0.0, help="camera datagram loss probability")
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--realtime-factor", type=float, default=1.0)
+  p.add_argument("--duration-s", type=float, default=None, help="stop after this (clock) time")
+  p.add_argument("--write-setup", help="write camera.json and marker.json into this folder")
+  p.add_argument("--trial-log", help="CSV of each trial's true outcome")
+  run.add_impairment_args(p)
+  args = p.parse_args(argv)
+  cv2.setNumThreads(1)
+  try:
+    cfg = SimRobotConfig(
+      object=args.object,
+      friction_range=_range(args.friction),
+      mass_range_g=_range(args.mass_g),
+      grip_latency_s=args.grip_latency_s,
+      camera_fps=args.camera_fps,
+      camera_latency_s=args.camera_latency_ms / 1000.0,
+      jpeg_quality=args.jpeg_quality,
+      noise_sigma=args.noise_sigma,
+      command_timeout_s=args.command_timeout_s,
+    )
+    clock = run.ScaledClock(args.realtime_factor)
+    imp = run._impairments(args)
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  log_f = open(args.trial_log, "w", newline="") if args.trial_log else None  # noqa: SIM115
+  writer = None
+  if log_f is not None:
+    writer = csv.DictWriter(log_f, TRUTH_COLUMNS)
+    writer.writeheader()
+
+  def on_trial(tr: TrialTruth) -> None:
+    if writer is not None:
+      writer.writerow(dataclasses.asdict(tr))
+      log_f.flush()
+
+  robot = SimRobot(
+    cfg,
+    bind=(args.host, args.port),
+    camera_bind=(args.host, args.camera_port),
+    clock=clock,
+    seed=args.seed,
+    impairments=imp,
+    frame_loss=args.frame_loss,
+    on_trial=on_trial,
+  )
+  with robot:
+    if args.write_setup:
+      write_setup(args.write_setup, robot)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+      signal.signal(sig, lambda *_: robot.stop())
+    host, port = robot.address
+    chost, cport = robot.camera_address
+    print(f"simrobot: link {host}:{port} camera {chost}:{cport}", flush=True)
+    robot.serve(args.duration_s)
+    ok = sum(t.success for t in robot.trials)
+    print(
+      f"simrobot: {len(robot.trials)} trials, {ok} successful; "
+      + ", ".join(f"{k} {v}" for k, v in robot.counts.items())
+      + f"; link {robot.link.counts}",
+      flush=True,
+    )
+  if log_f is not None:
+    log_f.close()
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,1228 @@
+"""Evaluation sweeps: policies and the scripted expert over objects x friction x mass x trials.
+
+A sweep runs every cell of one object and one static environment setting (grip latency,
+observation noise, observation delay: static ``EnvConfig`` fields that change the compiled
+program) in ONE jitted program, vmapped over (policy, friction, mass, trial); friction, mass,
+goal and the noise key are traced inputs, so every grid of the same shape reuses the program.
+``Evaluator`` caches the compiled programs per (env config, batch shape, policy parameter
+shapes); its ``sweep`` returns per-trial outcomes and per-cell records.
+
+Policies run inside the program as a pure-jnp MLP (ReLU hidden layers, greedy argmax over the
+logits) from the numpy policy format (``regrasp_mjx.deploy.policy``); the scripted expert
+(which reads the true state) and ``hold`` (always action 0) are policies of the same batch,
+selected per policy by a mode flag, so one program serves them all. Policies whose MLPs have
+different depths get one program each; widths are zero-padded to the widest, which leaves the
+logits unchanged (a zero-weight unit contributes nothing).
+
+Every trial runs with ``success_after_grip`` on internally: after the grip command the fingers
+close and the object settles, which measures overshoot. Both success criteria come out of the
+same trajectory: the paper's (the grip was commanded within ``grip_radius_mm`` of the goal
+before a drop and within ``episode_steps``) and the settled one (still within the radius after
+``settle_steps``). Trials are paired: every cell, object and policy sees the same goals and
+noise keys, so differences between cells come from friction, mass and policy alone.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import io as _io
+import itertools
+import json
+import math
+import pathlib
+import re
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from regrasp_mjx import assets, expert, io, mdp
+from regrasp_mjx.config import EnvConfig
+from regrasp_mjx.deploy import policy as np_policy
+
+TABLE4_OBJECTS = ("cuboid", "cylinder")
+EXTRA_OBJECTS = ("hammer", "cuboid_real", "cylinder_real")
+DEFAULT_OBJECTS = TABLE4_OBJECTS + EXTRA_OBJECTS
+DEFAULT_FRICTION = (0.1, 0.3, 0.5)
+# The extra objects use the Table 4 masses too, although the hammer's nominal mass is 255 g and
+# the Table 1 objects' are 161 g and 126 g: the grid asks how each shape copes with the same
+# mass range, not how it behaves at its own weight.
+DEFAULT_MASS_G = (120.0, 150.0, 200.0)
+DEFAULT_TRIALS = 50
+Z95 = 1.959963984540054
+"""The two-sided 95% normal quantile of the Wilson interval."""
+
+# The paper's Table 4: success over 50 random goals, [mass g][mu 0.1, 0.3, 0.5]. The paper's
+# PPO and BC rows give the light mass as 100 g where its GAIL rows say 120 g; we keep the
+# published masses, so a 120 g cell has a GAIL reference only and a 100 g cell PPO/BC ones.
+PAPER_FRICTION = (0.1, 0.3, 0.5)
+PAPER_TABLE4: dict[str, dict[str, dict[float, tuple[float, float, float]]]] = {
+  "gail": {
+    "cuboid": {120.0: (0.88, 0.92, 0.86), 150.0: (0.94, 0.94, 0.96), 200.0: (0.88, 0.84, 0.90)},
+    "cylinder": {120.0: (0.82, 0.84, 0.84), 150.0: (0.88, 0.86, 0.86), 200.0: (0.88, 0.84, 0.91)},
+  },
+  "ppo": {
+    "cuboid": {100.0: (0.48, 0.46, 0.44), 150.0: (0.52, 0.56, 0.64), 200.0: (0.53, 0.54, 0.46)},
+    "cylinder": {100.0: (0.42, 0.37, 0.46), 150.0: (0.52, 0.54, 0.44), 200.0: (0.42, 0.40, 0.46)},
+  },
+  "bc": {
+    "cuboid": {100.0: (0.66, 0.72, 0.78), 150.0: (0.82, 0.83, 0.81), 200.0: (0.62, 0.78, 0.80)},
+    "cylinder": {100.0: (0.78, 0.66, 0.72), 150.0: (0.76, 0.78, 0.76), 200.0: (0.68, 0.64, 0.74)},
+  },
+}
+
+MODE_MLP, MODE_EXPERT, MODE_HOLD = 0, 1, 2
+BUILTIN_POLICIES = ("expert", "hold")
+
+
+def paper_reference(algo: str, object_name: str, friction: float, mass_g: float) -> float | None:
+  """The paper's Table 4 success of ``algo`` in this cell, or None where it published none."""
+  rows = PAPER_TABLE4.get(algo, {}).get(object_name, {})
+  for m, values in rows.items():
+    if abs(m - mass_g) < 1e-6:
+      for mu, v in zip(PAPER_FRICTION, values, strict=True):
+        if abs(mu - friction) < 1e-9:
+          return v
+  return None
+
+
+def wilson_interval(successes: int, trials: int, z: float = Z95) -> tuple[float, float]:
+  """The Wilson score interval of a binomial proportion (95% by default), clipped to [0, 1]."""
+  if trials < 1 or not 0 <= successes <= trials:
+    raise ValueError(f"need 0 <= successes <= trials and trials >= 1, got {successes}/{trials}")
+  p = successes / trials
+  z2n = z * z / trials
+  centre = (p + z2n / 2) / (1 + z2n)
+  half = z / (1 + z2n) * math.sqrt(p * (1 - p) / trials + z2n / (4 * trials))
+  return max(0.0, centre - half), min(1.0, centre + half)
+
+
+# ---------------------------------------------------------------------------------------- grid
+def _floats(values: Sequence[Any], name: str, unit: str, positive: bool) -> tuple[float, ...]:
+  if len(values) == 0:
+    raise ValueError(f"empty {name} axis: give at least one value")
+  out = []
+  for v in values:
+    x = float(v)
+    if not math.isfinite(x) or (x <= 0 if positive else x < 0):
+      bound = "> 0" if positive else ">= 0"
+      raise ValueError(f"{name} values must be finite and {bound}{unit}, got {v}")
+    out.append(x)
+  if len(set(out)) != len(out):
+    raise ValueError(f"{name} axis has repeated values: {list(values)}")
+  return tuple(out)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Grid:
+  """What a sweep covers. Defaults: the paper's Table 4 plus rows for three more objects."""
+
+  objects: tuple[str, ...] = DEFAULT_OBJECTS
+  """Object assets, one program each (their geoms differ)."""
+  friction: tuple[float, ...] = DEFAULT_FRICTION
+  """Object-palm friction coefficients (traced: all share one program)."""
+  mass_g: tuple[float, ...] = DEFAULT_MASS_G
+  """Object masses in g (traced)."""
+  trials: int = DEFAULT_TRIALS
+  """Trials per cell; with goals_mm, the goals are cycled to this many."""
+  goals_mm: tuple[float, ...] | None = None
+  """Explicit goals in mm instead of random ones from the paper's goal set."""
+  seed: int = 0
+  """Seed of the random goals and of the observation-noise keys."""
+  grip_latency_s: tuple[float, ...] = (0.0,)
+  """Grip latencies in s (static: one program per value)."""
+  obs_noise_mm: tuple[float, ...] = (0.0,)
+  """Std of the observed object position's noise in mm (static)."""
+  obs_delay_steps: tuple[int, ...] = (0,)
+  """Observation delays in control steps (static)."""
+  success_after_grip: bool = False
+  """Report the settled success (after the grip closed) as "success" instead of the paper's."""
+
+  def __post_init__(self):
+    if len(self.objects) == 0:
+      raise ValueError("empty objects axis: give at least one object")
+    for o in self.objects:
+      assets.check_object(o)
+    if len(set(self.objects)) != len(self.objects):
+      raise ValueError(f"objects axis has repeated values: {list(self.objects)}")
+    # Same bounds as EnvConfig's friction_range and mass_range_g.
+    fr = _floats(self.friction, "friction", "", positive=True)
+    if max(fr) > 2:
+      raise ValueError(f"friction values must be <= 2, got {max(fr)}")
+    ms = _floats(self.mass_g, "mass", " g", positive=True)
+    if max(ms) > 5000:
+      raise ValueError(f"mass values must be <= 5000 g, got {max(ms)}")
+    if isinstance(self.trials, bool) or int(self.trials) != self.trials or self.trials < 1:
+      raise ValueError(f"trials must be an integer >= 1, got {self.trials}")
+    if self.goals_mm is not None:
+      if len(self.goals_mm) == 0:
+        raise ValueError("empty goals axis: give at least one goal or leave --goals out")
+      if not all(math.isfinite(float(g)) for g in self.goals_mm):
+        raise ValueError(f"goals must be finite mm, got {list(self.goals_mm)}")
+    lat = _floats(self.grip_latency_s, "grip latency", " s", positive=False)
+    noise = _floats(self.obs_noise_mm, "obs noise", " mm", positive=False)
+    if len(self.obs_delay_steps) == 0:
+      raise ValueError("empty obs delay axis: give at least one value")
+    if any(int(d) != d or d < 0 for d in self.obs_delay_steps):
+      raise ValueError(f"obs delay values must be integers >= 0, got {list(self.obs_delay_steps)}")
+    if len(set(self.obs_delay_steps)) != len(self.obs_delay_steps):
+      raise ValueError(f"obs delay axis has repeated values: {list(self.obs_delay_steps)}")
+    object.__setattr__(self, "friction", fr)
+    object.__setattr__(self, "mass_g", ms)
+    object.__setattr__(self, "grip_latency_s", lat)
+    object.__setattr__(self, "obs_noise_mm", noise)
+    object.__setattr__(self, "obs_delay_steps", tuple(int(d) for d in self.obs_delay_steps))
+    if self.goals_mm is not None:
+      object.__setattr__(self, "goals_mm", tuple(float(g) for g in self.goals_mm))
+
+  @property
+  def criterion(self) -> str:
+    return "after_grip" if self.success_after_grip else "paper"
+
+  @property
+  def settings(self) -> list[dict[str, Any]]:
+    """The static settings (grip latency x obs noise x obs delay), one program per object each."""
+    return [
+      {"grip_latency_s": a, "obs_noise_mm": b, "obs_delay_steps": c}
+      for a, b, c in itertools.product(self.grip_latency_s, self.obs_noise_mm, self.obs_delay_steps)
+    ]
+
+  @property
+  def cells_per_object(self) -> int:
+    return len(self.friction) * len(self.mass_g)
+
+  def to_dict(self) -> dict[str, Any]:
+    return dataclasses.asdict(self)
+
+
+# ------------------------------------------------------------------------------------ policies
+@dataclasses.dataclass(frozen=True)
+class Policy:
+  """A policy as the sweep runs it: numpy MLP layers and normaliser, or a built-in mode."""
+
+  name: str
+  mode: int = MODE_MLP
+  layers: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
+  """[(w [in, out], b [out]), ...]; ReLU after every layer but the last (the logits)."""
+  obs_mean: np.ndarray | None = None
+  obs_std: np.ndarray | None = None
+  obs_clip: float = 0.0
+  algo: str = ""
+  """gail, ppo or bc (the paper's reference row), expert or hold; '' when unknown."""
+  source: str = ""
+  ctrl_dt_s: float | None = None
+  wrist_step_rad: float | None = None
+
+  @property
+  def obs_dim(self) -> int | None:
+    return int(self.layers[0][0].shape[0]) if self.layers else None
+
+  @property
+  def depth(self) -> int:
+    return len(self.layers)
+
+
+def expert_policy() -> Policy:
+  return Policy(name="expert", mode=MODE_EXPERT, algo="expert", source="regrasp_mjx.expert")
+
+
+def hold_policy() -> Policy:
+  return Policy(name="hold", mode=MODE_HOLD, algo="hold", source="always action 0")
+
+
+def policy_from_arrays(
+  name: str,
+  layers: Sequence[tuple[np.ndarray, np.ndarray]],
+  obs_mean: np.ndarray,
+  obs_std: np.ndarray,
+  obs_clip: float,
+  algo: str = "",
+  source: str = "",
+  ctrl_dt_s: float | None = None,
+  wrist_step_rad: float | None = None,
+) -> Policy:
+  """An MLP policy from numpy layers and its observation normaliser."""
+  layers = tuple(
+    (np.asarray(w, np.float32), np.asarray(b, np.float32).reshape(-1)) for w, b in layers
+  )
+  if not layers:
+    raise ValueError(f"policy {name}: no layers")
+  if layers[-1][0].shape[1] != 3:
+    raise ValueError(f"policy {name}: {layers[-1][0].shape[1]} logits, expected 3 actions")
+  return Policy(
+    name=name,
+    layers=layers,
+    obs_mean=np.asarray(obs_mean, np.float32).reshape(-1),
+    obs_std=np.asarray(obs_std, np.float32).reshape(-1),
+    obs_clip=float(obs_clip),
+    algo=algo,
+    source=source,
+    ctrl_dt_s=ctrl_dt_s,
+    wrist_step_rad=wrist_step_rad,
+  )
+
+
+def _policy_file(path: pathlib.Path, name: str) -> Policy:
+  # load_policy validates the file; the arrays are then read as stored (float32), not through
+  # the runtime's float64 copies.
+  meta = np_policy.load_policy(path).metadata
+  arrays = io.load_npz(path, "policy")
+  n_layers = sum(1 for k in arrays if k.startswith("policy/w"))
+  layers = [(arrays[f"policy/w{i}"], arrays[f"policy/b{i}"]) for i in range(n_layers)]
+  return policy_from_arrays(
+    name,
+    layers,
+    arrays["obs_mean"],
+    arrays["obs_std"],
+    float(arrays["obs_clip"]),
+    algo=str(meta.get("algo", "")),
+    source=str(path),
+    ctrl_dt_s=float(meta["ctrl_dt_s"]),
+    wrist_step_rad=float(meta["wrist_step_rad"]),
+  )
+
+
+def _checkpoint(path: pathlib.Path, name: str) -> Policy:
+  from regrasp_mjx import export, run
+
+  cfg, ts, ckpt = run.load_run_state(path)
+  host = jax.device_get(ts)
+  one = jax.tree.map(lambda x: x[0], host)  # seed 0, as the run's own policy.npz
+  return policy_from_arrays(
+    name,
+    export.policy_layers(one.policy_params),
+    np.asarray(one.normalizer.mean),
+    np.asarray(one.normalizer.std),
+    cfg.net.obs_clip,
+    algo=cfg.algo,
+    source=str(ckpt),
+    ctrl_dt_s=cfg.env.ctrl_dt,
+    wrist_step_rad=cfg.env.wrist_step_rad,
+  )
+
+
+def _default_name(path: pathlib.Path) -> str:
+  if path.is_dir():
+    return path.resolve().name
+  if re.match(r"^ckpt_\d+$", path.stem) and path.parent.name == "checkpoints":
+    return f"{path.resolve().parent.parent.name}@{path.stem}"
+  if path.stem.startswith("policy") and (path.parent / "config.json").is_file():
+    return path.resolve().parent.name + ("" if path.stem == "policy" else f"@{path.stem}")
+  return path.stem
+
+
+def check_policy_spec(spec: str) -> None:
+  """Raises ValueError for a spec that is neither a built-in name nor an existing path."""
+  if spec in BUILTIN_POLICIES:
+    return
+  path = pathlib.Path(spec)
+  if not path.exists():
+    raise ValueError(
+      f"policy {spec}: no such run folder, checkpoint or policy file "
+      f"(built-in policies: {', '.join(BUILTIN_POLICIES)})"
+    )
+  if path.is_dir() and not (path / "config.json").is_file():
+    raise ValueError(f"policy {spec}: a folder without config.json is not a run folder")
+
+
+def load_policy(spec: str, name: str | None = None) -> Policy:
+  """A policy from 'expert', 'hold', a run folder, a checkpoint or a numpy policy ``.npz``.
+
+  A run folder's exported ``policy.npz`` is used when present, else its newest checkpoint
+  (seed 0). An ``.npz`` holding ``__record__`` is a checkpoint, one holding ``metadata`` a
+  policy file.
+  """
+  if spec == "expert":
+    return expert_policy()
+  if spec == "hold":
+    return hold_policy()
+  check_policy_spec(spec)
+  path = pathlib.Path(spec)
+  name = name or _default_name(path)
+  if path.is_dir():
+    if (path / "policy.npz").is_file():
+      return _policy_file(path / "policy.npz", name)
+    return _checkpoint(path, name)
+  try:
+    with np.load(path, allow_pickle=False) as z:
+      names = set(z.files)
+  except (ValueError, OSError, EOFError) as e:
+    raise ValueError(f"policy {spec}: not a readable .npz ({type(e).__name__}: {e})") from e
+  if "__record__" in names:
+    return _checkpoint(path, name)
+  return _policy_file(path, name)
+
+
+def load_policies(specs: Sequence[str], include_expert: bool = True) -> list[Policy]:
+  """Loads each spec (names made unique); the expert is appended unless already listed."""
+  policies = [load_policy(s) for s in specs]
+  if include_expert and not any(p.mode == MODE_EXPERT for p in policies):
+    policies.append(expert_policy())
+  seen: dict[str, int] = {}
+  out = []
+  for p in policies:
+    n = seen.get(p.name, 0)
+    seen[p.name] = n + 1
+    out.append(p if n == 0 else dataclasses.replace(p, name=f"{p.name}#{n + 1}"))
+  return out
+
+
+def check_policies(policies: Sequence[Policy], cfg: EnvConfig) -> None:
+  """Raises ValueError for a policy that the environment cannot drive as it was trained."""
+  if not policies:
+    raise ValueError("no policies to evaluate")
+  for p in policies:
+    if p.mode != MODE_MLP:
+      continue
+    if p.obs_dim != cfg.obs_size:
+      raise ValueError(
+        f"policy {p.name} ({p.source}) takes {p.obs_dim}-D observations but the environment "
+        f"gives {cfg.obs_size}-D {list(cfg.obs_names)}; "
+        + (
+          "evaluate it with --obs-velocities"
+          if p.obs_dim == 6
+          else "evaluate it without --obs-velocities"
+          if p.obs_dim == 4
+          else "it was not trained on this task"
+        )
+      )
+    for field, mine, theirs in (
+      ("ctrl_dt", cfg.ctrl_dt, p.ctrl_dt_s),
+      ("wrist_step_rad", cfg.wrist_step_rad, p.wrist_step_rad),
+    ):
+      if theirs is not None and abs(mine - theirs) > 1e-9:
+        raise ValueError(
+          f"policy {p.name} was trained with {field} {theirs}, the evaluation uses {mine}: "
+          "its actions would mean something else"
+        )
+
+
+class PolicyBatch(NamedTuple):
+  """Stacked parameters of P policies of one depth, widths zero-padded; [P, ...] leaves."""
+
+  mode: jax.Array
+  """MODE_MLP, MODE_EXPERT or MODE_HOLD per policy, [P] int32."""
+  w: tuple[jax.Array, ...]
+  b: tuple[jax.Array, ...]
+  obs_mean: jax.Array
+  obs_std: jax.Array
+  obs_clip: jax.Array
+
+
+def stack_policies(policies: Sequence[Policy], obs_dim: int) -> PolicyBatch:
+  """Stacks policies of one depth (built-in ones get zero weights of that depth)."""
+  depths = {p.depth for p in policies if p.mode == MODE_MLP}
+  if len(depths) > 1:
+    raise ValueError(f"policies of depths {sorted(depths)} cannot share one batch")
+  depth = depths.pop() if depths else 2
+  hidden = max(
+    [w.shape[1] for p in policies if p.mode == MODE_MLP for w, _ in p.layers[:-1]] or [1]
+  )
+  dims = [obs_dim] + [hidden] * (depth - 1) + [3]
+  n = len(policies)
+  ws = [np.zeros((n, dims[i], dims[i + 1]), np.float32) for i in range(depth)]
+  bs = [np.zeros((n, dims[i + 1]), np.float32) for i in range(depth)]
+  mean = np.zeros((n, obs_dim), np.float32)
+  std = np.ones((n, obs_dim), np.float32)
+  clip = np.zeros((n,), np.float32)
+  for i, p in enumerate(policies):
+    if p.mode != MODE_MLP:
+      continue
+    for j, (w, b) in enumerate(p.layers):
+      ws[j][i, : w.shape[0], : w.shape[1]] = w
+      bs[j][i, : b.shape[0]] = b
+    mean[i], std[i], clip[i] = p.obs_mean, p.obs_std, p.obs_clip
+  return PolicyBatch(
+    mode=np.array([p.mode for p in policies], np.int32),
+    w=tuple(ws),
+    b=tuple(bs),
+    obs_mean=mean,
+    obs_std=std,
+    obs_clip=clip,
+  )
+
+
+def mlp_action(w, b, obs_mean, obs_std, obs_clip, obs: jax.Array) -> jax.Array:
+  """Greedy action of one MLP for observations [..., obs_dim] (the numpy runtime's maths)."""
+  x = (obs - obs_mean) / obs_std
+  x = jnp.where(obs_clip > 0, jnp.clip(x, -obs_clip, obs_clip), x)
+  for wi, bi in zip(w[:-1], b[:-1], strict=True):
+    x = jax.nn.relu(x @ wi + bi)
+  return jnp.argmax(x @ w[-1] + b[-1], axis=-1).astype(jnp.int32)
+
+
+# ------------------------------------------------------------------------------------- rollout
+class TrialSummary(NamedTuple):
+  """Per-trial outcome, [B] each (B = policies x trials, policy-major)."""
+
+  grip_step: jax.Array
+  """Control step of the grip command (its count from 1), -1 if none: the paper's success."""
+  paper_end_step: jax.Array
+  paper_error_mm: jax.Array
+  """|O_p - G_p| when the paper's episode ended (grip, drop or timeout)."""
+  paper_dropped: jax.Array
+  settled_success: jax.Array
+  """Still within the grip radius after settling."""
+  settled_error_mm: jax.Array
+  settled_dropped: jax.Array
+  overshoot_mm: jax.Array
+  """|O_p(end) - O_p(grip command)| (0 if never gripped)."""
+  nonfinite: jax.Array
+  end_step: jax.Array
+
+
+class RolloutOutput(NamedTuple):
+  summary: TrialSummary
+  object_mm: jax.Array
+  """True O_p per control step, [T + 1, B] (index 0: the reset state), frozen after the end."""
+  wrist_rad: jax.Array
+  """W_p per control step, [T + 1, B]."""
+  qpos: jax.Array
+  """Full qpos of the recorded (video) trials, [T + 1, P, R, nq]."""
+  steps: jax.Array
+  """Loop iterations run (the last trial's end)."""
+
+
+def _internal_config(base: EnvConfig, object_name: str, setting: dict[str, Any]) -> EnvConfig:
+  """The env the sweep runs: settle after the grip, with settle_steps more room to do it."""
+  return dataclasses.replace(
+    base,
+    object=object_name,
+    success_after_grip=True,
+    episode_steps=base.episode_steps + base.settle_steps,
+    friction_range=None,
+    mass_range_g=None,
+    **setting,
+  )
+
+
+def make_rollout(env, paper_steps: int) -> Callable[..., RolloutOutput]:
+  """The batched rollout of one environment (a RegraspEnv with success_after_grip on).
+
+  ``rollout(policies, friction [K], mass_g [K], goal_mm [K], keys [K, 2], video_k [R])`` runs
+  every policy on the same K trials under one ``lax.while_loop`` that stops when all trials
+  ended. A trial ends when it settled after the grip, dropped, went non-finite, or reached
+  ``paper_steps`` without a grip (the paper's timeout).
+  """
+  cfg = env.cfg
+  horizon = cfg.episode_steps
+  nq = env.mj_model.nq
+
+  def rollout(pb: PolicyBatch, friction, mass_g, goal_mm, keys, video_k) -> RolloutOutput:
+    n_pol, k = pb.mode.shape[0], friction.shape[0]
+    b = n_pol * k
+    tasks = jax.vmap(env.reset_task)(keys, friction, mass_g, goal_mm)
+    tasks = jax.tree.map(
+      lambda x: jnp.broadcast_to(x[None], (n_pol, *x.shape)).reshape((b, *x.shape[1:])), tasks
+    )
+    mode = jnp.repeat(pb.mode, k)
+
+    def video_q(t):
+      return t.data.qpos.reshape(n_pol, k, nq)[:, video_k]
+
+    obj0 = jax.vmap(env.object_mm)(tasks)
+    rec_obj = jnp.zeros((horizon + 1, b)).at[0].set(obj0)
+    rec_wrist = jnp.zeros((horizon + 1, b)).at[0].set(jax.vmap(env.wrist_rad)(tasks))
+    rec_q = jnp.zeros((horizon + 1, n_pol, video_k.shape[0], nq)).at[0].set(video_q(tasks))
+    zf, zb, zi = jnp.zeros(b), jnp.zeros(b, bool), jnp.zeros(b, jnp.int32)
+    summary = TrialSummary(zi - 1, zi, zf, zb, zb, zf, zb, zf, zb, zi)
+    carry = (jnp.int32(0), tasks, ~zb, ~zb, summary, rec_obj, rec_wrist, rec_q)
+
+    def cond(c):
+      return (c[0] < horizon) & c[2].any()
+
+    def body(c):
+      t, tasks, active, paper_open, s, rec_obj, rec_wrist, rec_q = c
+      obs = jax.vmap(env._observe)(tasks)
+      obj = jax.vmap(env.object_mm)(tasks)
+      vel = jax.vmap(env.object_vel_mm_s)(tasks)
+      a_exp = expert.expert_action(obj, tasks.goal_mm, vel, xp=jnp)
+      a_mlp = jax.vmap(mlp_action)(
+        pb.w, pb.b, pb.obs_mean, pb.obs_std, pb.obs_clip, obs.reshape(n_pol, k, -1)
+      ).reshape(b)
+      action = jnp.where(mode == MODE_MLP, a_mlp, jnp.where(mode == MODE_EXPERT, a_exp, 0))
+      new, _, done, m = jax.vmap(env.step_task)(tasks, action)
+      step = new.step
+      grip_now = new.gripped & ~tasks.gripped
+      dropped = m["dropped"] > 0
+      bad = m["nonfinite"] > 0
+      # A non-finite step reports distance 0; the last finite distance is the honest error.
+      dist = jnp.where(bad, jnp.abs(obj - tasks.goal_mm), m["distance_mm"])
+      timeout = (step >= paper_steps) & ~new.gripped
+      paper_end = paper_open & (grip_now | dropped | bad | timeout)
+      end = active & ((done > 0) | timeout)
+      w = jnp.where
+      s = TrialSummary(
+        grip_step=w(active & grip_now, step, s.grip_step),
+        paper_end_step=w(paper_end, step, s.paper_end_step),
+        paper_error_mm=w(paper_end, dist, s.paper_error_mm),
+        paper_dropped=w(paper_end, dropped, s.paper_dropped),
+        settled_success=w(end, m["success"] > 0, s.settled_success),
+        settled_error_mm=w(end, dist, s.settled_error_mm),
+        settled_dropped=w(end, dropped, s.settled_dropped),
+        overshoot_mm=w(end, m["overshoot_mm"], s.overshoot_mm),
+        nonfinite=w(end, bad, s.nonfinite),
+        end_step=w(end, step, s.end_step),
+      )
+
+      def keep(old, nw):
+        return jnp.where(active.reshape((b,) + (1,) * (nw.ndim - 1)), nw, old)
+
+      tasks = jax.tree.map(keep, tasks, new)
+      t = t + 1
+      o = jax.vmap(env.object_mm)(tasks)
+      rec_obj = rec_obj.at[t].set(jnp.where(jnp.isfinite(o), o, jnp.nan))
+      rec_wrist = rec_wrist.at[t].set(jax.vmap(env.wrist_rad)(tasks))
+      rec_q = rec_q.at[t].set(video_q(tasks))
+      return (t, tasks, active & ~end, paper_open & ~paper_end, s, rec_obj, rec_wrist, rec_q)
+
+    t, _, _, _, s, rec_obj, rec_wrist, rec_q = jax.lax.while_loop(cond, body, carry)
+    return RolloutOutput(s, rec_obj, rec_wrist, rec_q, t)
+
+  return rollout
+
+
+# --------------------------------------------------------------------------------- the sweep
+@dataclasses.dataclass
+class ObjectRun:
+  """Per-trial outcomes of one object under one static setting (host arrays).
+
+  Trials are ordered (friction, mass, trial): trial index k = (i_mu * n_mass + i_m) * N + n.
+  """
+
+  object: str
+  setting: dict[str, Any]
+  policies: list[str]
+  friction: np.ndarray
+  """[K]"""
+  mass_g: np.ndarray
+  goal_mm: np.ndarray
+  keys: np.ndarray
+  """[K, 2] uint32: the reset keys (observation noise)."""
+  summary: dict[str, np.ndarray]
+  """TrialSummary fields, [P, K] each."""
+  object_mm: np.ndarray
+  """[T + 1, P, K]"""
+  wrist_rad: np.ndarray
+  video_k: np.ndarray
+  """[R] trial indices whose full qpos was kept."""
+  qpos: np.ndarray
+  """[T + 1, P, R, nq]"""
+  ctrl_dt: float
+  loop_steps: int
+  """Control steps the program ran (its slowest trial's end): every trial is stepped this often."""
+
+
+@dataclasses.dataclass
+class SweepResult:
+  records: list[dict[str, Any]]
+  runs: list[ObjectRun]
+  grid: Grid
+  env: EnvConfig
+  policies: list[Policy]
+  compile_s: float
+  """Time compiling programs not already in this Evaluator (lower + compile, exactly)."""
+  run_s: float
+  """Time running the compiled programs, results on the host."""
+  programs: int
+  """Distinct programs this sweep ran."""
+  compiled: int
+  """Of those, how many were compiled by this sweep."""
+
+
+RESULT_FIELDS: dict[str, type] = {
+  "policy": str,
+  "algo": str,
+  "object": str,
+  "friction": float,
+  "mass_g": float,
+  "grip_latency_s": float,
+  "obs_noise_mm": float,
+  "obs_delay_steps": int,
+  "criterion": str,
+  "trials": int,
+  "successes": int,
+  "success": float,
+  "success_ci_low": float,
+  "success_ci_high": float,
+  "success_paper": float,
+  "success_settled": float,
+  "final_error_mm": float,
+  "time_to_goal_s": float,
+  "drop_rate": float,
+  "overshoot_mm": float,
+  "nonfinite": int,
+  "paper_reference": float,
+}
+"""One record per policy x cell x static setting, in CSV column order."""
+OPTIONAL_FIELDS = ("time_to_goal_s", "overshoot_mm", "paper_reference")
+"""Fields that are None where undefined (no success, no grip, no published value)."""
+
+
+def trial_arrays(grid: Grid, cfg: EnvConfig) -> dict[str, np.ndarray]:
+  """The per-trial inputs of one object: friction, mass_g, goal_mm [K] and keys [K, 2]."""
+  n = grid.trials
+  if grid.goals_mm is not None:
+    goals = np.resize(np.asarray(grid.goals_mm, np.float32), n)
+  else:
+    u = np.random.default_rng(grid.seed).random((n, 2))
+    goals = mdp.sample_goal(u[:, 0], u[:, 1], cfg, np).astype(np.float32)
+  keys = np.asarray(jax.random.split(jax.random.PRNGKey(grid.seed), n))
+  mu, m = np.meshgrid(grid.friction, grid.mass_g, indexing="ij")
+  cells = mu.size
+  return {
+    "friction": np.repeat(mu.reshape(-1), n).astype(np.float32),
+    "mass_g": np.repeat(m.reshape(-1), n).astype(np.float32),
+    "goal_mm": np.tile(goals, cells),
+    "keys": np.tile(keys, (cells, 1)).astype(np.uint32),
+  }
+
+
+def video_trials(grid: Grid, n_videos: int, object_index: int) -> np.ndarray:
+  """Trial indices of one object to record for video: video j goes to object j mod n_objects,
+  spread evenly over that object's trials (so the videos cover frictions and masses)."""
+  r = len(range(object_index, n_videos, len(grid.objects)))
+  k = grid.cells_per_object * grid.trials
+  r = min(r, k)
+  return (
+    np.unique(np.linspace(0, k - 1, r).round().astype(np.int32)) if r else np.zeros(0, np.int32)
+  )
+
+
+def _mean(x: np.ndarray) -> float | None:
+  return float(np.mean(x)) if x.size else None
+
+
+def cell_records(run: ObjectRun, grid: Grid, policies: Sequence[Policy]) -> list[dict[str, Any]]:
+  """One record per policy and (friction, mass) cell of one ObjectRun."""
+  s, n, n_mass = run.summary, grid.trials, len(grid.mass_g)
+  after = grid.success_after_grip
+  out = []
+  for p, pol in enumerate(policies):
+    for i_mu, mu in enumerate(grid.friction):
+      for i_m, mass in enumerate(grid.mass_g):
+        k = slice((i_mu * n_mass + i_m) * n, (i_mu * n_mass + i_m + 1) * n)
+        grip = s["grip_step"][p, k]
+        paper_ok, settled_ok = grip >= 0, s["settled_success"][p, k]
+        ok = settled_ok if after else paper_ok
+        wins = int(ok.sum())
+        lo, hi = wilson_interval(wins, n)
+        err = s["settled_error_mm"][p, k] if after else s["paper_error_mm"][p, k]
+        drop = s["settled_dropped"][p, k] if after else s["paper_dropped"][p, k]
+        t_goal = _mean(grip[ok] * run.ctrl_dt)
+        out.append(
+          {
+            "policy": pol.name,
+            "algo": pol.algo,
+            "object": run.object,
+            "friction": float(mu),
+            "mass_g": float(mass),
+            "grip_latency_s": float(run.setting["grip_latency_s"]),
+            "obs_noise_mm": float(run.setting["obs_noise_mm"]),
+            "obs_delay_steps": int(run.setting["obs_delay_steps"]),
+            "criterion": grid.criterion,
+            "trials": n,
+            "successes": wins,
+            "success": wins / n,
+            "success_ci_low": lo,
+            "success_ci_high": hi,
+            "success_paper": float(paper_ok.mean()),
+            "success_settled": float(settled_ok.mean()),
+            "final_error_mm": float(err.mean()),
+            "time_to_goal_s": t_goal,
+            "drop_rate": float(drop.mean()),
+            "overshoot_mm": _mean(s["overshoot_mm"][p, k][paper_ok]),
+            "nonfinite": int(s["nonfinite"][p, k].sum()),
+            "paper_reference": paper_reference(pol.algo, run.object, float(mu), float(mass)),
+          }
+        )
+  return out
+
+
+def _groups(policies: Sequence[Policy]) -> list[list[int]]:
+  """Indices of policies per program: one group per MLP depth, built-ins join the first."""
+  by_depth: dict[int, list[int]] = {}
+  for i, p in enumerate(policies):
+    if p.mode == MODE_MLP:
+      by_depth.setdefault(p.depth, []).append(i)
+  groups = [by_depth[d] for d in sorted(by_depth)] or [[]]
+  groups[0] = sorted(groups[0] + [i for i, p in enumerate(policies) if p.mode != MODE_MLP])
+  return groups
+
+
+class Evaluator:
+  """Builds environments and compiles rollout programs once, reused by every sweep.
+
+  A program is cached per (internal env config, policy-batch shapes, number of trials, number
+  of recorded video trials), so a second grid of the same shape, other frictions, masses,
+  goals, seeds or policy weights included, runs without compiling.
+  """
+
+  def __init__(self):
+    self._envs: dict[EnvConfig, Any] = {}
+    self._programs: dict[tuple, Any] = {}
+
+  def env(self, cfg: EnvConfig):
+    if cfg not in self._envs:
+      # The env imports Brax and MJX (seconds), so importing this module stays cheap for the
+      # command line's argument checks.
+      from regrasp_mjx.env import RegraspEnv
+
+      self._envs[cfg] = RegraspEnv(cfg)
+    return self._envs[cfg]
+
+  def program(self, cfg: EnvConfig, paper_steps: int, args: tuple) -> tuple[Any, float]:
+    """The compiled rollout for these argument shapes, and the seconds compiling took (0 if
+    cached)."""
+    shapes = tuple((tuple(x.shape), str(x.dtype)) for x in jax.tree.leaves(args))
+    key = (cfg, paper_steps, shapes)
+    if key in self._programs:
+      return self._programs[key], 0.0
+    fn = jax.jit(make_rollout(self.env(cfg), paper_steps))
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    self._programs[key] = compiled
+    return compiled, time.perf_counter() - t0
+
+  def sweep(
+    self,
+    policies: Sequence[Policy],
+    grid: Grid,
+    env: EnvConfig | None = None,
+    video: int = 0,
+    log: Callable[[str], None] | None = None,
+  ) -> SweepResult:
+    """Runs every policy over the grid; ``env`` sets everything the grid does not (episode
+    length, settle steps, solver...). ``video`` trials per policy keep their full qpos."""
+    base = env or EnvConfig()
+    check_policies(policies, base)
+    if grid.goals_mm is not None and max(abs(g) for g in grid.goals_mm) >= base.drop_distance_mm:
+      raise ValueError(
+        f"goals must lie within +-{base.drop_distance_mm} mm (the drop distance), "
+        f"got {list(grid.goals_mm)}"
+      )
+    groups = _groups(policies)
+    runs, records = [], []
+    compile_s = run_s = 0.0
+    programs: set = set()
+    compiled_n = 0
+    for setting in grid.settings:
+      for oi, obj in enumerate(grid.objects):
+        cfg = _internal_config(base, obj, setting)
+        trials = trial_arrays(grid, cfg)
+        vk = video_trials(grid, video, oi)
+        parts = []
+        for group in groups:
+          pb = stack_policies([policies[i] for i in group], cfg.obs_size)
+          args = (
+            pb,
+            trials["friction"],
+            trials["mass_g"],
+            trials["goal_mm"],
+            trials["keys"],
+            vk,
+          )
+          prog, c_s = self.program(cfg, base.episode_steps, args)
+          programs.add(id(prog))
+          compiled_n += c_s > 0
+          compile_s += c_s
+          t0 = time.perf_counter()
+          out = jax.device_get(jax.block_until_ready(prog(*args)))
+          run_s += time.perf_counter() - t0
+          parts.append((group, out))
+          if log:
+            what = f"compiled in {c_s:.1f} s, " if c_s else ""
+            log(
+              f"{obj} {_setting_label(setting)}: {len(group)} policies x "
+              f"{len(trials['friction'])} trials, {what}{int(out.steps)} steps"
+            )
+        run = _merge(obj, setting, policies, trials, vk, parts, cfg.ctrl_dt)
+        runs.append(run)
+        records.extend(cell_records(run, grid, policies))
+    return SweepResult(
+      records=records,
+      runs=runs,
+      grid=grid,
+      env=base,
+      policies=list(policies),
+      compile_s=compile_s,
+      run_s=run_s,
+      programs=len(programs),
+      compiled=compiled_n,
+    )
+
+
+def _merge(obj, setting, policies, trials, vk, parts, ctrl_dt) -> ObjectRun:
+  """Puts the outputs of the per-depth programs back into policy order."""
+  order = np.argsort(np.concatenate([np.array(g, int) for g, _ in parts]))
+  n_pol, k = len(policies), len(trials["friction"])
+
+  def cat(get, axis):
+    return np.concatenate([get(o) for _, o in parts], axis=axis).take(order, axis=axis)
+
+  summary = {
+    f: cat(lambda o, f=f: np.asarray(getattr(o.summary, f)).reshape(-1, k), 0)
+    for f in TrialSummary._fields
+  }
+  t1 = parts[0][1].object_mm.shape[0]
+  assert summary["grip_step"].shape == (n_pol, k)
+  return ObjectRun(
+    object=obj,
+    setting=dict(setting),
+    policies=[p.name for p in policies],
+    friction=trials["friction"],
+    mass_g=trials["mass_g"],
+    goal_mm=trials["goal_mm"],
+    keys=trials["keys"],
+    summary=summary,
+    object_mm=cat(lambda o: np.asarray(o.object_mm).reshape(t1, -1, k), 1),
+    wrist_rad=cat(lambda o: np.asarray(o.wrist_rad).reshape(t1, -1, k), 1),
+    video_k=np.asarray(vk),
+    qpos=cat(lambda o: np.asarray(o.qpos), 1),
+    ctrl_dt=ctrl_dt,
+    loop_steps=max(int(o.steps) for _, o in parts),
+  )
+
+
+def _setting_label(setting: dict[str, Any]) -> str:
+  return (
+    f"grip latency {setting['grip_latency_s']:g} s, obs noise {setting['obs_noise_mm']:g} mm, "
+    f"obs delay {setting['obs_delay_steps']} steps"
+  )
+
+
+# ------------------------------------------------------------------------------- records I/O
+def write_json(path: str | pathlib.Path, records: list[dict], meta: dict | None = None):
+  """Writes {"meta": ..., "records": [...]} atomically (undefined values are null)."""
+  return io.atomic_write_json(path, {"meta": meta or {}, "records": records})
+
+
+def write_csv(path: str | pathlib.Path, records: list[dict]):
+  """Writes one row per record; floats as repr (exact), None as an empty field."""
+  buf = _io.StringIO()
+  w = csv.DictWriter(buf, fieldnames=list(RESULT_FIELDS), lineterminator="\n")
+  w.writeheader()
+  for r in records:
+    w.writerow(
+      {
+        k: "" if r[k] is None else repr(r[k]) if isinstance(r[k], float) else r[k]
+        for k in RESULT_FIELDS
+      }
+    )
+  return io.atomic_write_bytes(path, buf.getvalue().encode())
+
+
+def _coerce(field: str, value: Any) -> Any:
+  if value is None or (value == "" and field in OPTIONAL_FIELDS):
+    if field not in OPTIONAL_FIELDS:
+      raise ValueError(f"results field {field!r} is empty")
+    return None
+  return RESULT_FIELDS[field](value)
+
+
+def load_results(path: str | pathlib.Path) -> list[dict[str, Any]]:
+  """The records of a ``results.json`` or ``results.csv`` (the same records for both)."""
+  path = pathlib.Path(path)
+  if path.suffix == ".json":
+    rows = json.loads(path.read_text())["records"]
+  elif path.suffix == ".csv":
+    with open(path, newline="") as f:
+      rows = list(csv.DictReader(f))
+  else:
+    raise ValueError(f"{path}: expected a .json or .csv results file")
+  out = []
+  for i, r in enumerate(rows):
+    missing = [k for k in RESULT_FIELDS if k not in r]
+    if missing:
+      raise ValueError(f"{path}: record {i} lacks {', '.join(missing)}")
+    out.append({k: _coerce(k, r[k]) for k in RESULT_FIELDS})
+  return out
+
+
+# ------------------------------------------------------------------------------------- tables
+def _fmt(v: float | None, kind: str) -> str:
+  if v is None or (isinstance(v, float) and not math.isfinite(v)):
+    return "-"
+  if kind == "rate":
+    return f"{v:.2f}"
+  if kind == "mm":
+    return f"{v:.1f}"
+  return f"{v:.2f}"
+
+
+METRICS = {
+  "success": ("success rate", "rate"),
+  "ci": ("95% Wilson interval of the success rate", "ci"),
+  "other": ("success rate under the other criterion", "rate"),
+  "final_error_mm": ("mean final error |O_p - G_p| (mm)", "mm"),
+  "time_to_goal_s": ("mean time to the grip command over successful trials (s)", "s"),
+  "drop_rate": ("drop rate", "rate"),
+  "overshoot_mm": ("mean overshoot |O_p(end) - O_p(grip)| over gripped trials (mm)", "mm"),
+}
+
+
+def criterion_text(grid: Grid, env: EnvConfig) -> str:
+  if grid.success_after_grip:
+    return (
+      f"success after the grip: still within {env.grip_radius_mm:g} mm of the goal "
+      f"{env.settle_steps} steps after the grip command"
+    )
+  return (
+    f"the paper's success: the grip was commanded within {env.grip_radius_mm:g} mm of the goal "
+    f"before a drop and within {env.episode_steps} steps"
+  )
+
+
+def _setting_key(r: dict) -> tuple:
+  return (r["grip_latency_s"], r["obs_noise_mm"], r["obs_delay_steps"])
+
+
+def format_table(records: list[dict], metric: str = "success") -> str:
+  """Records laid out as the paper's Table 4: rows policy x mass, columns object x friction.
+
+  Under each policy with a published Table 4 row, a "paper" row gives the reference where the
+  cell (object, friction, mass) matches one; "-" elsewhere. One block per static setting.
+  """
+  title, kind = METRICS[metric]
+  width = 11 if kind == "ci" else 7
+  blocks = []
+  for st in dict.fromkeys(_setting_key(r) for r in records):
+    rs = [r for r in records if _setting_key(r) == st]
+    objects = list(dict.fromkeys(r["object"] for r in rs))
+    frictions = sorted({r["friction"] for r in rs})
+    masses = sorted({r["mass_g"] for r in rs})
+    policies = list(dict.fromkeys(r["policy"] for r in rs))
+    cell = {(r["policy"], r["object"], r["friction"], r["mass_g"]): r for r in rs}
+    label_w = max(14, *(len(p) + 1 for p in policies))
+
+    row = functools.partial(_table_row, label_w=label_w, per_group=len(frictions))
+    group_w = width * len(frictions)
+    setting = dict(zip(("grip_latency_s", "obs_noise_mm", "obs_delay_steps"), st, strict=True))
+    lines = [
+      f"{title}; {_setting_label(setting)}",
+      " " * (label_w + 7) + "".join(" |" + f"  {o}".ljust(group_w) for o in objects),
+      row("policy", "mass g", [f"mu {mu:g}".rjust(width) for _ in objects for mu in frictions]),
+    ]
+    lines.append("-" * len(lines[-1]))
+    for p in policies:
+      algo = next(r["algo"] for r in rs if r["policy"] == p)
+      for mass in masses:
+        cells = [
+          _cell_text(cell.get((p, o, mu, mass)), metric, kind, width)
+          for o in objects
+          for mu in frictions
+        ]
+        lines.append(row(p, f"{mass:g}", cells))
+      if metric == "success" and algo in PAPER_TABLE4:
+        for mass in masses:
+          cells = [
+            _fmt(paper_reference(algo, o, mu, mass), "rate").rjust(width)
+            for o in objects
+            for mu in frictions
+          ]
+          lines.append(row(f"  paper {algo.upper()}", f"{mass:g}", cells))
+    blocks.append("\n".join(lines))
+  return "\n\n".join(blocks)
+
+
+def _table_row(label: str, mass: str, cells: list[str], label_w: int, per_group: int) -> str:
+  groups = [cells[i : i + per_group] for i in range(0, len(cells), per_group)]
+  return f"{label:<{label_w}}{mass:>7}" + "".join(" |" + "".join(g) for g in groups)
+
+
+def _cell_text(r: dict | None, metric: str, kind: str, width: int) -> str:
+  if r is None:
+    return " " * width
+  if metric == "ci":
+    return f"{r['success_ci_low']:.2f}-{r['success_ci_high']:.2f}".rjust(width)
+  if metric == "other":
+    v = r["success_paper"] if r["criterion"] == "after_grip" else r["success_settled"]
+  else:
+    v = r[metric]
+  return _fmt(v, kind).rjust(width)
+
+
+def full_report(result: SweepResult) -> str:
+  """Every metric as a Table 4 layout, headed by the criterion and the grid."""
+  g, env = result.grid, result.env
+  other = "settled" if g.criterion == "paper" else "paper"
+  head = [
+    f"criterion: {criterion_text(g, env)} (other criterion: {other})",
+    f"{g.trials} trials per cell, "
+    + (f"goals {list(g.goals_mm)} mm" if g.goals_mm else f"random goals (seed {g.seed})")
+    + f", |goal| in [{env.goal_min_mm:g}, {env.goal_max_mm:g}] mm",
+  ]
+  return "\n".join(head) + "\n\n" + "\n\n".join(format_table(result.records, m) for m in METRICS)
+
+
+# -------------------------------------------------------------------------------------- plots
+def safe_name(name: str) -> str:
+  """A policy name as a file-name part."""
+  return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+
+
+def plot_heatmaps(result: SweepResult, out_dir: str | pathlib.Path) -> list[pathlib.Path]:
+  """One PNG per policy: success over friction x mass, a panel per object (rows: settings)."""
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  out_dir = pathlib.Path(out_dir)
+  g = result.grid
+  settings = g.settings
+  paths = []
+  cell = {
+    (
+      r["policy"],
+      r["object"],
+      r["friction"],
+      r["mass_g"],
+      r["grip_latency_s"],
+      r["obs_noise_mm"],
+      r["obs_delay_steps"],
+    ): r
+    for r in result.records
+  }
+  for pol in result.policies:
+    fig, axes = plt.subplots(
+      len(settings),
+      len(g.objects),
+      figsize=(max(5.5, 2.8 * len(g.objects) + 1.2), 2.4 * len(settings) + 0.8),
+      squeeze=False,
+      layout="constrained",
+    )
+    for si, st in enumerate(settings):
+      for oi, obj in enumerate(g.objects):
+        a = np.array(
+          [
+            [
+              cell[
+                (
+                  pol.name,
+                  obj,
+                  mu,
+                  m,
+                  st["grip_latency_s"],
+                  st["obs_noise_mm"],
+                  st["obs_delay_steps"],
+                )
+              ]["success"]
+              for mu in g.friction
+            ]
+            for m in g.mass_g
+          ]
+        )
+        ax = axes[si, oi]
+        im = ax.imshow(a, vmin=0, vmax=1, cmap="RdYlGn", origin="lower", aspect="auto")
+        for (i, j), v in np.ndenumerate(a):
+          ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=8)
+        ax.set_xticks(range(len(g.friction)), [f"{x:g}" for x in g.friction])
+        ax.set_yticks(range(len(g.mass_g)), [f"{x:g}" for x in g.mass_g])
+        ax.set_xlabel("friction")
+        if oi == 0:
+          ax.set_ylabel("mass g")
+        title = obj if len(settings) == 1 else f"{obj}\n{_setting_label(st)}"
+        ax.set_title(title, fontsize=8 if len(settings) > 1 else 10)
+    fig.colorbar(im, ax=axes, shrink=0.8, label=f"success ({g.criterion})")
+    fig.suptitle(
+      f"{pol.name}: success over friction x mass, {g.trials} trials per cell", fontsize=10
+    )
+    path = out_dir / f"heatmap_{safe_name(pol.name)}.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    paths.append(path)
+  return paths
+
+
+def example_trials(grid: Grid, n: int = 3) -> list[int]:
+  """Trial indices for trajectory plots: trial i at friction i (cycled), the middle mass."""
+  n_mass, out = len(grid.mass_g), []
+  for i in range(min(n, grid.trials * len(grid.friction))):
+    i_mu = i % len(grid.friction)
+    trial = (i // len(grid.friction) + i) % grid.trials
+    out.append((i_mu * n_mass + n_mass // 2) * grid.trials + trial)
+  return out
+
+
+def plot_trajectories(
+  result: SweepResult, out_dir: str | pathlib.Path, n: int = 3
+) -> list[pathlib.Path]:
+  """The paper's Fig. 6 d-f per policy: O_p, G_p and W_p against time for a few trials, a row
+  per object (first static setting)."""
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+
+  out_dir = pathlib.Path(out_dir)
+  runs = [r for r in result.runs if r.setting == result.grid.settings[0]]
+  ks = example_trials(result.grid, n)
+  paths = []
+  for p, pol in enumerate(result.policies):
+    fig, axes = plt.subplots(
+      len(runs), len(ks), figsize=(4.2 * len(ks), 2.6 * len(runs)), squeeze=False
+    )
+    for ri, run in enumerate(runs):
+      for ci, k in enumerate(ks):
+        ax = axes[ri, ci]
+        end = int(run.summary["end_step"][p, k])
+        t = np.arange(end + 1) * run.ctrl_dt
+        ax.plot(t, run.object_mm[: end + 1, p, k], label="object O_p")
+        ax.axhline(run.goal_mm[k], color="k", ls="--", lw=1, label="goal G_p")
+        grip = int(run.summary["grip_step"][p, k])
+        if grip >= 0:
+          ax.axvline(grip * run.ctrl_dt, color="g", ls=":", lw=1, label="grip command")
+        ax.set_ylabel("mm")
+        ax2 = ax.twinx()
+        ax2.plot(t, run.wrist_rad[: end + 1, p, k], color="tab:red", lw=1, label="wrist W_p")
+        ax2.set_ylabel("rad", color="tab:red")
+        ok = "success" if grip >= 0 else "fail"
+        ax.set_title(f"{run.object}, mu {run.friction[k]:g}, {run.mass_g[k]:g} g: {ok}", fontsize=9)
+        if ri == len(runs) - 1:
+          ax.set_xlabel("time s")
+        if ri == 0 and ci == 0:
+          h1, l1 = ax.get_legend_handles_labels()
+          h2, l2 = ax2.get_legend_handles_labels()
+          ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="best")
+    fig.suptitle(f"{pol.name}: object position, goal and wrist angle")
+    fig.tight_layout()
+    path = out_dir / f"trajectories_{safe_name(pol.name)}.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    paths.append(path)
+  return paths
+
+
+def write_outputs(
+  result: SweepResult, out_dir: str | pathlib.Path, plots: bool = True
+) -> dict[str, Any]:
+  """table.txt, results.json, results.csv and (with ``plots``) the PNGs; returns the paths."""
+  out_dir = pathlib.Path(out_dir)
+  out_dir.mkdir(parents=True, exist_ok=True)
+  report = full_report(result)
+  io.atomic_write_bytes(out_dir / "table.txt", (report + "\n").encode())
+  meta = {
+    "grid": result.grid.to_dict(),
+    "env": result.env.to_dict(),
+    "policies": [{"name": p.name, "algo": p.algo, "source": p.source} for p in result.policies],
+    "criterion": criterion_text(result.grid, result.env),
+    "compile_s": result.compile_s,
+    "run_s": result.run_s,
+    "programs": result.programs,
+    "device": jax.devices()[0].device_kind,
+  }
+  paths: dict[str, Any] = {
+    "table": out_dir / "table.txt",
+    "json": write_json(out_dir / "results.json", result.records, meta),
+    "csv": write_csv(out_dir / "results.csv", result.records),
+  }
+  if plots:
+    paths["heatmaps"] = plot_heatmaps(result, out_dir)
+    paths["trajectories"] = plot_trajectories(result, out_dir)
+  return paths

@@ -1,0 +1,491 @@
+"""The closed deployment loop: controller, simulated robot and teleoperation over loopback UDP.
+
+The controller and the simulated robot talk over real sockets on 127.0.0.1 (ephemeral ports),
+in one process (the robot on a thread) or as two processes through their CLIs. A hand-built
+policy (``run.save_tilt_policy``) stands in for a trained one, so nothing here depends on
+training. Every loop is bounded in count and in time; trials are shortened.
+
+What must hold whatever the link does (1 %, 10 %, 50 % loss with duplicates, reordering, bit
+flips and truncation on both directions): every datagram the controller sends is a valid,
+finite, in-range message; it steps the policy and sends PD commands only on feedback and
+marker younger than its hold time and otherwise repeats its last safe command; silence or a
+lost marker makes it hold, then stop within its stop time, and stay stopped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import os
+import pathlib
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from regrasp_mjx import demos, expert
+from regrasp_mjx.config import EnvConfig
+from regrasp_mjx.deploy import link, protocol, run, simrobot, teleop
+from regrasp_mjx.deploy.policy import load_policy
+from regrasp_mjx.sim import RegraspSim
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+# The predictive grip (latency + finger closing) is what makes the hand-built policy succeed at
+# 30 fps / 30 ms; short return timeouts keep trials short (the P law never fully returns).
+FAST = dict(grip_predict_s=0.2, return_timeout_s=0.3, stop_linger_s=0.3)
+
+
+@pytest.fixture(scope="module")
+def tilt_path(tmp_path_factory):
+  return run.save_tilt_policy(tmp_path_factory.mktemp("policy") / "tilt.npz")
+
+
+@pytest.fixture(scope="module")
+def tilt(tilt_path):
+  return load_policy(tilt_path)
+
+
+class Tap:
+  """A socket wrapper that keeps a copy of every datagram sent through it."""
+
+  def __init__(self, sock):
+    self.sock, self.sent = sock, []
+
+  def sendto(self, data, address, /):
+    self.sent.append(bytes(data))
+    return self.sock.sendto(data, address)
+
+  def __getattr__(self, name):
+    return getattr(self.sock, name)
+
+
+@contextlib.contextmanager
+def serving(**kw):
+  """A SimRobot serving on a thread (at most 60 s), stopped and closed on exit."""
+  robot = simrobot.SimRobot(kw.pop("cfg", simrobot.SimRobotConfig()), **kw)
+  th = threading.Thread(target=robot.serve, kwargs={"duration_s": 60.0}, daemon=True)
+  th.start()
+  try:
+    yield robot
+  finally:
+    robot.stop()
+    th.join(timeout=10)
+    robot.close()
+    assert not th.is_alive()
+
+
+@contextlib.contextmanager
+def controller(robot, policy, cfg, impairments=None, seed=0):
+  """A Controller talking to ``robot``; yields (controller, tap, log rows)."""
+  clock = robot.clock
+  taps = []
+
+  def wrap(raw):
+    s = raw if impairments is None else link.LossySocket(raw, impairments, seed, clock)
+    taps.append(Tap(s))
+    return taps[-1]
+
+  rx = protocol.Receiver(
+    cfg.hold_s,
+    types=[protocol.MsgType.FEEDBACK, protocol.MsgType.ACK],
+    clock_offset_s=0.0,
+    clock=clock,
+  )
+  rows = []
+  cam = run.UdpFrameSource(robot.camera_address, clock=clock)
+  ep = link.UdpEndpoint(peer=robot.address, receiver=rx, wrap=wrap, clock=clock)
+  est = run.MarkerSetup.from_scene(robot.scene).estimator(robot.camera)
+  try:
+    yield run.Controller(policy, ep, cam, est, cfg, clock=clock, log=rows.append), taps[0], rows
+  finally:
+    ep.close()
+    cam.close()
+
+
+def assert_only_valid_messages(sent):
+  """Every datagram decodes; COMMANDs are finite and within the hand's range."""
+  assert sent
+  for data in sent:
+    msg = protocol.decode(data)
+    assert isinstance(msg, protocol.Message), msg
+    if msg.type is protocol.MsgType.COMMAND:
+      c = msg.body
+      assert math.isfinite(c.wrist_target_rad) and abs(c.wrist_target_rad) <= 0.88
+      assert math.isfinite(c.grip) and 0.0 <= c.grip <= 1.0
+    else:
+      assert msg.type is protocol.MsgType.RESET
+
+
+def assert_fresh_or_holding(rows, cfg):
+  """RUN only on fresh data; HOLD repeats the last RUN command exactly."""
+  last = None
+  for r in rows:
+    if r["mode"] == "run":
+      assert r["feedback_age_s"] <= cfg.hold_s and r["marker_age_s"] <= cfg.hold_s, r
+      last = r["command_rad"]
+    elif r["mode"] == "hold" and last is not None:
+      assert r["command_rad"] == last, r
+    if r["action"] >= 0:  # the policy stepped: on fresh data only
+      assert r["feedback_age_s"] <= cfg.hold_s and r["marker_age_s"] <= cfg.hold_s, r
+
+
+# ---------------------------------------------------------------------------------------------
+# Pieces.
+
+
+def test_frame_datagrams_round_trip_and_reject_damage():
+  img = simrobot.Renderer(simrobot.S.HandScene(), simrobot.S.realsense_like_camera()).render(5.0)
+  body = run.encode_frame(img, 7, 12.5)
+  data = run.stamp_frame(body, 12.6)
+  assert len(data) <= run.MAX_DATAGRAM
+  seq, t_cap, t_send, jpeg = run.parse_frame(data)
+  assert (seq, t_cap, t_send) == (7, 12.5, 12.6)
+  flipped = bytearray(data)
+  flipped[100] ^= 0x10
+  assert run.parse_frame(bytes(flipped)) == "bad_crc"
+  assert run.parse_frame(data[:-5]) == "bad_length"
+  assert run.parse_frame(data[:10]) == "short"
+  assert run.parse_frame(b"XXXX" + data[4:]) == "bad_magic"
+  # A client returns only the newest frame of a burst and never an older one afterwards.
+  with contextlib.closing(__import__("socket").socket(2, 2)) as server:
+    server.bind(("127.0.0.1", 0))
+    src = run.UdpFrameSource(server.getsockname())
+    try:
+      src.subscribe()
+      sub, client = server.recvfrom(64)
+      assert sub == run.SUBSCRIBE
+      for t in (3.0, 1.0, 2.0):
+        server.sendto(run.stamp_frame(run.encode_frame(img, int(t), t), t), client)
+      server.sendto(bytes(flipped), client)
+      select.select([src], [], [], 2.0)
+      time.sleep(0.05)
+      f = src.poll()
+      assert f is not None and f.t_capture == 3.0 and f.image.shape == img.shape
+      assert np.abs(f.image.astype(int) - img).mean() < 3  # JPEG at quality 85
+      server.sendto(run.stamp_frame(run.encode_frame(img, 9, 2.5), 2.5), client)
+      time.sleep(0.05)
+      assert src.poll() is None
+      assert src.counts["bad_crc"] == 1 and src.counts["old"] == 3
+    finally:
+      src.close()
+
+
+def test_tilt_policy_steers_to_its_tilt(tilt):
+  pol = tilt
+  # w* = -clip(k e, +-0.34), k = 0.34 / 40 mm. Level wrist, goal +40: w* = -0.34, so tilt
+  # negative (action 2); goal -40: positive (1); at w* (within 0.005 rad): hold (0).
+  assert pol.act([0.0, 0.0, 40.0, 40.0]) == 2
+  assert pol.act([0.0, 0.0, -40.0, 40.0]) == 1
+  assert pol.act([-0.338, 0.0, 40.0, 40.0]) == 0
+  # e = 20 mm: w* = -0.17; at -0.34 the wrist is too far, so back (1).
+  assert pol.act([-0.34, 20.0, 40.0, 20.0]) == 1
+
+
+def test_observation_follows_the_policy_layout():
+  obs = run.observation_fn(["goal_pos_mm", "distance_mm", "wrist_angle_rad", "object_vel_mm_s"])
+  np.testing.assert_array_equal(obs(0.1, 30.0, 40.0, -5.0, 0.2), [40.0, 10.0, 0.1, -5.0])
+  with pytest.raises(ValueError, match="friction"):
+    run.observation_fn(["wrist_angle_rad", "friction"])
+
+
+def test_quantized_actions_and_sources(tmp_path):
+  # Glove 0.004 rad above the wrist target: below half a step, hold; 0.006: step up.
+  assert teleop.quantize_action(0.104, 0.1) == 0
+  assert teleop.quantize_action(0.106, 0.1) == 1
+  assert teleop.quantize_action(0.0, 0.3) == 2
+  sweep = teleop.sweep_source(0.4, 4.0)
+  assert sweep(1.0) == pytest.approx((0.4, 0.0)) and sweep(3.0) == pytest.approx((-0.4, 0.0))
+  assert sweep(4.1) is None
+  p = tmp_path / "targets.csv"
+  p.write_text("t_s,wrist_target_rad,grip\n0,0.0\n0.5,0.2,0\n1.0,0.3,1\n")
+  src = teleop.csv_source(p)
+  assert src(0.2) == (0.0, 0.0) and src(0.7) == (0.2, 0.0) and src(1.0) == (0.3, 1.0)
+  assert src(1.01) is None
+  p.write_text("0,0.1\n1,nan\n")
+  with pytest.raises(ValueError, match="row 2"):
+    teleop.csv_source(p)
+
+
+def test_keyboard_source_without_a_tty():
+  src = teleop.KeyboardSource(io.StringIO("ddxadgq"), step_rad=0.01)
+  out = []
+  for _ in range(1000):  # bounded; q ends it after 6 keys
+    v = src(0.0)
+    if v is None:
+      break
+    if v != (0.0, 0.0) and (not out or v != out[-1]):  # ticks before/between keys repeat
+      out.append(v)
+    time.sleep(0.001)
+  keys = out
+  assert keys == pytest.approx([(0.01, 0), (0.02, 0), (0.01, 0), (0.02, 0), (0.02, 1.0)])
+
+
+# ---------------------------------------------------------------------------------------------
+# Closed loop, one process.
+
+
+def test_clean_loop_grips_at_the_goal(tilt):
+  cfg = run.ControllerConfig(**FAST)
+  with serving() as robot, controller(robot, tilt, cfg) as (ctrl, tap, rows):
+    s = ctrl.run_trial(40.0, seed=1, trial=0)
+    robot.stop()
+  truth = robot.trials[-1]
+  assert s.outcome == "done" and s.gripped and truth.gripped, s.line()
+  assert truth.success and s.success, (s.line(), truth)
+  # The camera chain measures the truth: the object rests in the grip at the end.
+  assert abs(s.final_error_mm - truth.final_error_mm) < 1.0
+  assert s.detected >= 0.95 * s.frames > 0
+  assert sum(r["mode"] == "run" for r in rows) >= 0.9 * len(rows)
+  lat = np.nanmedian([r["frame_latency_s"] for r in rows])
+  assert 0.03 <= lat < 0.08, lat  # configured 30 ms plus rendering, transport and decoding
+  assert_only_valid_messages(tap.sent)
+  assert_fresh_or_holding(rows, cfg)
+  assert robot.counts["comm_timeouts"] == 0
+
+
+@pytest.mark.parametrize("loss", [0.01, 0.1, 0.5])
+def test_lossy_link_never_yields_a_bad_or_stale_command(tilt, loss):
+  imp = link.Impairments(loss=loss, duplicate=0.1, reorder=0.1, corrupt=0.05, truncate=0.05)
+  cfg = run.ControllerConfig(approach_timeout_s=1.5, **FAST)
+  with serving(impairments=imp, seed=3) as robot:
+    with controller(robot, tilt, cfg, impairments=imp, seed=4) as (ctrl, tap, rows):
+      s = ctrl.run_trial(-40.0, seed=2, trial=0)
+      fb = ctrl.link.receiver.counts
+    robot.stop()
+  assert s.outcome in ("done", "timeout"), s.line()
+  assert_only_valid_messages(tap.sent)
+  assert_fresh_or_holding(rows, cfg)
+  rc = robot.link.receiver.counts
+  # The damage arrived and was rejected on both sides, never acted on.
+  assert rc["bad_crc"] + rc["bad_magic"] + rc["bad_version"] + rc["short"] > 0
+  assert fb["bad_crc"] + fb["bad_magic"] + fb["bad_version"] + fb["short"] > 0
+  assert rc["duplicate"] > 0 and fb["duplicate"] + fb["out_of_order"] > 0
+  if loss == 0.5:
+    assert s.hold_ticks > 0  # gaps of 5 lost feedbacks (0.1 s) happen at 50 %
+
+
+def test_silence_stops_within_stop_time_and_stays_stopped(tilt):
+  cfg = run.ControllerConfig(hold_s=0.1, stop_s=0.3, **{**FAST, "stop_linger_s": 0.8})
+  with serving() as robot, controller(robot, tilt, cfg) as (ctrl, tap, rows):
+    mute = threading.Timer(0.7, lambda: setattr(robot, "feedback_enabled", False))
+    unmute = threading.Timer(1.3, lambda: setattr(robot, "feedback_enabled", True))
+    mute.start(), unmute.start()
+    s = ctrl.run_trial(40.0, seed=1, trial=0)
+    mute.cancel(), unmute.cancel()
+  assert s.outcome == "stopped" and "feedback" in s.stop_reason, s.line()
+  first_stop = next(i for i, r in enumerate(rows) if r["mode"] == "stop")
+  first_fb = next(i for i, r in enumerate(rows) if math.isfinite(r["feedback_age_s"]))
+  for r in rows[first_fb:first_stop]:
+    if r["feedback_age_s"] > cfg.hold_s:
+      assert r["mode"] == "hold"
+    assert r["feedback_age_s"] <= cfg.stop_s + cfg.ctrl_dt_s
+  # Stopped within its stop time (plus at most one tick), latched, sent every tick after.
+  assert rows[first_stop]["feedback_age_s"] <= cfg.stop_s + 1.5 * cfg.ctrl_dt_s
+  after = rows[first_stop:]
+  assert all(r["mode"] == "stop" and r["stop"] == 1 and r["sent"] == 1 for r in after)
+  assert any(r["feedback_age_s"] <= cfg.hold_s for r in after)  # feedback resumed: still stopped
+  assert_only_valid_messages(tap.sent)
+  assert_fresh_or_holding(rows, cfg)
+  assert robot._braking is not None  # the robot holds the wrist where the STOP found it
+
+
+def test_lost_marker_holds_then_stops(tilt):
+  cfg = run.ControllerConfig(hold_s=0.1, stop_s=0.3, **FAST)
+  with serving() as robot, controller(robot, tilt, cfg) as (ctrl, tap, rows):
+    hide = threading.Timer(0.7, lambda: setattr(robot, "marker_visible", False))
+    hide.start()
+    s = ctrl.run_trial(40.0, seed=1, trial=0)
+    hide.cancel()
+  assert s.outcome == "stopped" and s.stop_reason == "marker", s.line()
+  modes = [r["mode"] for r in rows]
+  first_hold = next(i for i, r in enumerate(rows) if r["marker_age_s"] > cfg.hold_s and i > 10)
+  first_stop = modes.index("stop")
+  assert modes[first_hold] == "hold" and first_hold < first_stop
+  assert rows[first_stop]["marker_age_s"] <= cfg.stop_s + 1.5 * cfg.ctrl_dt_s
+  assert set(modes[first_stop:]) == {"stop"}
+  assert_fresh_or_holding(rows, cfg)
+
+
+def test_unreachable_goal_is_refused(tilt):
+  with serving() as robot, controller(robot, tilt, run.ControllerConfig()) as (ctrl, _, _):
+    s = ctrl.run_trial(150.0, seed=0, trial=0)
+  assert s.outcome == "refused" and not s.success
+  assert robot.counts["refused"] >= 1 and robot.counts["resets"] == 0
+
+
+def test_malformed_frames_are_missed_not_fatal(tilt):
+  class Junk:
+    def __init__(self):
+      self.frames = iter([np.zeros((10, 10, 4), np.uint8), np.zeros((480, 640), np.uint8)])
+
+    def poll(self):
+      f = next(self.frames, None)
+      return None if f is None else run.Frame(f, time.monotonic(), 0, time.monotonic())
+
+  with link.UdpEndpoint() as ep:
+    est = run.MarkerSetup.from_scene(simrobot.S.HandScene()).estimator(
+      simrobot.S.realsense_like_camera()
+    )
+    ctrl = run.Controller(tilt, ep, Junk(), est)
+    ctrl._process_frames()
+    ctrl._process_frames()
+  assert ctrl.counts["bad_frames"] == 1 and ctrl.counts["frames"] == 2
+  assert ctrl.counts["detected"] == 0 and ctrl._marker is None
+
+
+# ---------------------------------------------------------------------------------------------
+# Separate processes through the CLIs.
+
+
+def _first_line(proc, timeout_s):
+  ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
+  assert ready, "no output from the process"
+  return proc.stdout.readline()
+
+
+def test_cli_controller_and_robot_processes(tmp_path, tilt_path):
+  robot = subprocess.Popen(
+    [
+      sys.executable,
+      "-m",
+      "regrasp_mjx.deploy.simrobot",
+      "--port=0",
+      "--camera-port=0",
+      f"--write-setup={tmp_path}",
+      f"--trial-log={tmp_path / 'truth.csv'}",
+      "--duration-s=60",
+    ],
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+    env=ENV,
+  )
+  try:
+    line = _first_line(robot, 30)
+    parts = line.split()
+    assert parts[:2] == ["simrobot:", "link"], line
+    addr, cam = parts[2], parts[4]
+    ctrl = subprocess.run(
+      [
+        sys.executable,
+        "-m",
+        "regrasp_mjx.deploy.run",
+        f"--policy={tilt_path}",
+        f"--robot={addr}",
+        f"--camera=udp:{cam}",
+        f"--calibration={tmp_path / 'camera.json'}",
+        f"--marker={tmp_path / 'marker.json'}",
+        "--trials=1",
+        "--goals=-40",
+        f"--log={tmp_path / 'log.csv'}",
+        f"--summary={tmp_path / 'summary.jsonl'}",
+        "--grip-predict-s=0.2",
+        "--return-timeout-s=0.3",
+      ],
+      capture_output=True,
+      text=True,
+      env=ENV,
+      timeout=60,
+    )
+    assert ctrl.returncode == 0, ctrl.stderr
+    assert "trial 0:" in ctrl.stdout and "success 1/1" in ctrl.stdout, ctrl.stdout
+  finally:
+    robot.send_signal(signal.SIGTERM)
+    out, err = robot.communicate(timeout=20)
+  assert robot.returncode == 0, err
+  assert "1 trials, 1 successful" in out, out
+  with open(tmp_path / "log.csv") as f:
+    r = csv.DictReader(f)
+    assert tuple(r.fieldnames) == run.LOG_COLUMNS
+    rows = list(r)
+  assert len(rows) > 50 and {row["trial"] for row in rows} == {"0"}
+  summary = json.loads((tmp_path / "summary.jsonl").read_text())
+  assert summary["success"] and summary["outcome"] == "done"
+  with open(tmp_path / "truth.csv") as f:
+    truth = list(csv.DictReader(f))
+  assert len(truth) == 1 and truth[0]["success"] == "True"
+
+
+def test_keyboard_cli_reads_a_pipe():
+  sink_rx = protocol.Receiver(5.0, types=[protocol.MsgType.GLOVE])
+  with link.UdpEndpoint(receiver=sink_rx) as sink:
+    host, port = sink.address
+    p = subprocess.run(
+      [sys.executable, "-m", "regrasp_mjx.deploy.teleop", "keyboard", f"--robot={host}:{port}"],
+      input="dddgq",
+      capture_output=True,
+      text=True,
+      env=ENV,
+      timeout=30,
+    )
+    assert p.returncode == 0, p.stderr
+    got = sink.recv(1.0)
+  seen = [(round(m.body.wrist_target_rad, 6), m.body.grip) for m in got]
+  keys = [v for i, v in enumerate(seen) if v != (0.0, 0.0) and (i == 0 or v != seen[i - 1])]
+  assert keys == [(0.01, 0.0), (0.02, 0.0), (0.03, 0.0), (0.03, 1.0)], seen
+
+
+# ---------------------------------------------------------------------------------------------
+# Teleoperated demonstrations.
+
+
+def test_teleoperated_demonstrations_validate_and_replay(tmp_path):
+  """An operator (the scripted expert, watching the twin) streams GLOVE packets over UDP."""
+  cfg = EnvConfig()
+  out = {}
+  with teleop.Recorder(cfg, seed=5) as rec:
+    th = threading.Thread(target=lambda: out.update(eps=rec.record(2, timeout_s=20.0)))
+    th.start()
+    sim = rec.sim
+    with link.UdpEndpoint(peer=rec.address) as glove:
+      deadline = time.monotonic() + 25.0
+      while th.is_alive() and time.monotonic() < deadline:
+        target = 0.0
+        if rec.recording:
+          a = int(expert.expert_action(sim.object_mm, sim.goal_mm, sim.object_vel_mm_s))
+          target = sim.wrist_target + (0.0, 0.01, -0.01)[a]
+        glove.send(protocol.Glove(float(np.clip(target, -0.88, 0.88))))
+        time.sleep(0.005)
+      fed_back = len(glove.recv(0.0))
+    th.join(timeout=5)
+  assert not th.is_alive()
+  eps = out["eps"]
+  path = teleop.save_demos(tmp_path / "teleop.npz", eps, cfg)
+  d = demos.load(path)  # validates again on the way in
+  assert d.n_episodes == 2 and d.success.all()
+  assert set(np.unique(d.actions)) <= {0, 1, 2} and (d.actions != 0).any()
+  assert fed_back > 0  # the recorder answers the glove with FEEDBACK
+  # Every recorded action is exactly what moved the wrist: replaying reproduces the episode.
+  replay = RegraspSim(cfg, seed=0)
+  start = 0
+  for e, n in enumerate(d.episode_lengths):
+    obs = replay.reset(float(d.goal_mm[e]), float(d.friction[e]), float(d.mass_g[e]))
+    for t in range(int(n)):
+      np.testing.assert_allclose(obs, d.obs[start + t], atol=1e-4)
+      obs = replay.step(int(d.actions[start + t])).obs
+    start += int(n)
+
+
+def test_deploy_loop_modules_need_no_jax():
+  code = """
+import sys
+import regrasp_mjx.deploy.run
+assert "mujoco" not in sys.modules, "the controller must not need mujoco"
+import regrasp_mjx.deploy.simrobot, regrasp_mjx.deploy.teleop
+bad = [m for m in ("jax", "jaxlib", "flax", "optax", "brax") if m in sys.modules]
+assert not bad, bad
+print("ok")
+"""
+  r = subprocess.run(
+    [sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=60
+  )
+  assert r.returncode == 0 and r.stdout.startswith("ok"), r.stderr

@@ -1,0 +1,245 @@
+"""The evaluation sweep (eval.py, regrasp_mjx.evaluation, regrasp_mjx.render) on a tiny grid.
+
+One program (cuboid; a random numpy policy, hold and the expert; mu 0.3 and 0.5 at 150 g; two
+trials per cell) is compiled once for the module, and the command-line test runs the same shapes,
+so the persistent compilation cache serves it. Everything else is host arithmetic or a
+subprocess that imports no jax.
+"""
+
+import ctypes.util
+import importlib.util
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from regrasp_mjx import evaluation as ev
+from regrasp_mjx import expert
+from regrasp_mjx.config import EnvConfig
+from regrasp_mjx.deploy import policy as np_policy
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+TINY = dict(objects=("cuboid",), friction=(0.3, 0.5), mass_g=(150.0,), trials=2)
+TINY_FLAGS = ["--objects", "cuboid", "--friction", "0.3", "0.5", "--mass", "150", "--trials", "2"]
+
+
+def _save_random_policy(path, obs_dim=4, hidden=(16, 16), seed=0, algo="bc"):
+  rng = np.random.default_rng(seed)
+  dims = [obs_dim, *hidden, 3]
+  layers = [
+    (rng.normal(size=(a, b)) / np.sqrt(a), rng.normal(size=b) * 0.1)
+    for a, b in zip(dims, dims[1:], strict=False)
+  ]
+  names = list(EnvConfig(obs_velocities=obs_dim == 6).obs_names)
+  meta = {
+    "obs_names": names,
+    "obs_units": ["?"] * obs_dim,
+    "actions": ["hold", "+0.01 rad", "-0.01 rad"],
+    "ctrl_dt_s": 0.02,
+    "wrist_step_rad": 0.01,
+    "algo": algo,
+    "config": {},
+  }
+  mean = np.array([0.0, 0.0, 0.0, 30.0, 0.0, 0.0][:obs_dim])
+  std = np.array([0.2, 20.0, 40.0, 15.0, 50.0, 1.0][:obs_dim])
+  return np_policy.save_policy(path, layers, mean, std, 10.0, meta)
+
+
+@pytest.fixture(scope="module")
+def cli():
+  """eval.py as a module (it lives at the repository root, outside the package)."""
+  spec = importlib.util.spec_from_file_location("eval_cli", ROOT / "eval.py")
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod
+
+
+@pytest.fixture(scope="module")
+def policy_file(tmp_path_factory):
+  return _save_random_policy(tmp_path_factory.mktemp("pol") / "rand.npz")
+
+
+@pytest.fixture(scope="module")
+def evaluator():
+  return ev.Evaluator()
+
+
+@pytest.fixture(scope="module")
+def swept(evaluator, policy_file):
+  policies = ev.load_policies([str(policy_file), "hold"])
+  assert [p.name for p in policies] == ["rand", "hold", "expert"]
+  return evaluator.sweep(policies, ev.Grid(**TINY))
+
+
+def _records(result, policy):
+  rs = [r for r in result.records if r["policy"] == policy]
+  assert len(rs) == 2  # two frictions x one mass
+  return rs
+
+
+def test_hold_reports_zero_success_in_every_cell(swept):
+  run = swept.runs[0]
+  for r in _records(swept, "hold"):
+    assert r["success"] == r["success_paper"] == r["success_settled"] == 0.0
+    assert r["successes"] == 0 and r["time_to_goal_s"] is None and r["overshoot_mm"] is None
+    # A level palm holds the object at the centre, so the final error is the goal's distance.
+    assert r["final_error_mm"] == pytest.approx(np.abs(run.goal_mm[:2]).mean(), abs=0.5)
+  # Hold never grips, so its trials run the paper's full 150-step horizon and no further.
+  assert (run.summary["end_step"][1] == 150).all()
+
+
+def test_expert_matches_single_environment_rollouts(swept, cuboid_env, jit_step):
+  """Each trial, replayed alone through the MJX env's jitted step, gives the same outcome."""
+  env, run, p = cuboid_env, swept.runs[0], 2  # the expert is the third policy
+  reset = jax.jit(env.reset_task)
+  wins = []
+  for k in range(len(run.friction)):
+    task = reset(run.keys[k], run.friction[k], run.mass_g[k], run.goal_mm[k])
+    steps, done = 0, 0.0
+    while not done:
+      t = jax.device_get(task)
+      a = expert.expert_action(env.object_mm(t), t.goal_mm, env.object_vel_mm_s(t))
+      task, _, done, m = jit_step(task, a)
+      steps, done = steps + 1, float(done) > 0
+    wins.append(bool(m["success"] > 0))
+    assert run.summary["grip_step"][p, k] == (steps if wins[-1] else -1), k
+    assert run.summary["paper_error_mm"][p, k] == pytest.approx(float(m["distance_mm"]), abs=1e-3)
+  assert sum(wins) >= 3, "the expert should reach most goals; the comparison needs successes"
+  rates = [r["success_paper"] for r in _records(swept, "expert")]
+  assert rates == [np.mean(wins[:2]), np.mean(wins[2:])]
+
+
+def test_wilson_interval_known_counts():
+  # 47/50: p = 0.94, z^2/n = 3.8415/50 = 0.076829; centre = (0.94 + 0.038415) / 1.076829
+  # = 0.908608; half = 1.959964 / 1.076829 * sqrt(0.94 * 0.06 / 50 + 3.8415 / 10000)
+  # = 1.820126 * sqrt(0.001128 + 0.000384) = 1.820126 * 0.038886 = 0.070778 -> [0.8378, 0.9794].
+  lo, hi = ev.wilson_interval(47, 50)
+  assert lo == pytest.approx(0.83783, abs=1e-4) and hi == pytest.approx(0.97939, abs=1e-4)
+  # 0/50: centre = half = 0.038415 / 1.076829 = 0.035674 -> [0, 0.0713].
+  assert ev.wilson_interval(0, 50) == pytest.approx((0.0, 0.071349), abs=1e-5)
+  lo, hi = ev.wilson_interval(50, 50)
+  assert lo == pytest.approx(1 - 0.071349, abs=1e-5) and hi == 1.0
+  with pytest.raises(ValueError):
+    ev.wilson_interval(3, 2)
+
+
+def test_results_round_trip_through_json_and_csv(swept, tmp_path):
+  ev.write_json(tmp_path / "r.json", swept.records, {"note": "x"})
+  ev.write_csv(tmp_path / "r.csv", swept.records)
+  assert ev.load_results(tmp_path / "r.json") == swept.records
+  assert ev.load_results(tmp_path / "r.csv") == swept.records
+  assert any(r["time_to_goal_s"] is None for r in swept.records)  # None survives both
+  bad = tmp_path / "bad.json"
+  bad.write_text(json.dumps({"records": [{"policy": "x"}]}))
+  with pytest.raises(ValueError, match="lacks algo"):
+    ev.load_results(bad)
+
+
+def test_bad_grids_rejected_by_the_cli():
+  cases = {
+    "empty friction axis": ["--friction"],
+    "mass values must be finite and > 0 g, got -5.0": ["--mass", "-5"],
+    "unknown object 'anvil'": ["--objects", "cuboid", "anvil"],
+    "no such run folder, checkpoint or policy file": ["no/such/run"],
+  }
+  # In parallel: each process imports jax (about 2 s) before it checks anything.
+  procs = {
+    msg: subprocess.Popen(
+      [sys.executable, str(ROOT / "eval.py"), *flags],
+      cwd=ROOT,
+      stdout=subprocess.PIPE,
+      stderr=subprocess.PIPE,
+      text=True,
+    )
+    for msg, flags in cases.items()
+  }
+  for msg, proc in procs.items():
+    out, err = proc.communicate(timeout=60)
+    err_lines = [line for line in err.splitlines() if "warp" not in line]
+    assert proc.returncode == 2, (msg, err)
+    assert len(err_lines) == 1 and err_lines[0].startswith("error: ") and msg in err_lines[0], err
+    assert out == ""
+
+
+def test_same_seed_gives_the_same_table(swept, evaluator):
+  again = evaluator.sweep(swept.policies, ev.Grid(**TINY))
+  assert again.compile_s == 0.0  # the cached program
+  assert again.records == swept.records
+  assert ev.format_table(again.records) == ev.format_table(swept.records)
+  a = ev.trial_arrays(ev.Grid(**TINY), EnvConfig())
+  b = ev.trial_arrays(ev.Grid(**TINY, seed=1), EnvConfig())
+  assert not np.array_equal(a["goal_mm"], b["goal_mm"])
+  assert ((np.abs(a["goal_mm"]) >= 30) & (np.abs(a["goal_mm"]) <= 50)).all()
+
+
+def test_jnp_policy_matches_the_numpy_runtime(policy_file, tmp_path):
+  """The sweep's MLP (zero-padded to a wider policy's width) acts as the deployment runtime."""
+  wide = _save_random_policy(tmp_path / "wide.npz", hidden=(32, 24), seed=1)
+  pols = [ev.load_policy(str(policy_file)), ev.load_policy(str(wide))]
+  pb = ev.stack_policies(pols + [ev.expert_policy()], 4)
+  assert pb.w[1].shape == (3, 32, 32)
+  obs = np.random.default_rng(2).normal(size=(256, 4)) * [0.3, 40, 40, 30]
+  for i, path in enumerate([policy_file, wide]):
+    want = np_policy.load_policy(path).act(obs)
+    got = ev.mlp_action(
+      [w[i] for w in pb.w], [b[i] for b in pb.b], pb.obs_mean[i], pb.obs_std[i], pb.obs_clip[i], obs
+    )
+    np.testing.assert_array_equal(np.asarray(got), want)
+
+
+def test_cli_evaluates_a_numpy_policy_file(cli, swept, policy_file, tmp_path, capsys):
+  """The command line on the fixture's grid: same records (same seed), table and files."""
+  cache = jax.config.jax_compilation_cache_dir or str(tmp_path / "cache")
+  out = tmp_path / "out"
+  rc = cli.main([str(policy_file), "hold", *TINY_FLAGS, "--out", str(out), "--cache", cache])
+  printed = capsys.readouterr().out
+  assert rc == 0
+  assert "mu 0.5" in printed and "sweep run" in printed and "compile" in printed
+  assert "paper BC" in printed  # the random policy claims algo bc: Table 4's 150 g row matches
+  assert ev.load_results(out / "results.csv") == swept.records
+  for f in ("table.txt", "results.json", "heatmap_rand.png", "trajectories_expert.png"):
+    assert (out / f).stat().st_size > 0, f
+
+
+def test_policy_with_velocity_observations_is_refused(cli, tmp_path, capsys):
+  path = _save_random_policy(tmp_path / "vel.npz", obs_dim=6)
+  with pytest.raises(ValueError, match="takes 6-D observations but the environment gives 4-D"):
+    ev.check_policies([ev.load_policy(str(path))], EnvConfig())
+  assert cli.main([str(path), *TINY_FLAGS, "--out", str(tmp_path)]) == 2
+  err = capsys.readouterr().err.strip()
+  assert err.startswith("error: ") and "--obs-velocities" in err and "\n" not in err
+
+
+@pytest.mark.skipif(
+  ctypes.util.find_library("OSMesa") is None, reason="libosmesa6 is not installed (no headless GL)"
+)
+def test_render_writes_a_video(tmp_path):
+  """A few frames through MuJoCo's offscreen renderer (OSMesa, in a fresh process)."""
+  out = tmp_path / "v.mp4"
+  code = (
+    "import numpy as np; from regrasp_mjx import assets, mdp, render; "
+    "m = assets.load_model('cylinder'); q = np.tile(m.qpos0, (4, 1)); "
+    "q[:, mdp.model_ids(m).wrist_qpos] = [0, .1, .2, .3]; "
+    f"print(render.render_trial('cylinder', q, {str(out)!r}, goal_mm=40.0, caption='test'))"
+  )
+  env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": str(ROOT)}
+  r = subprocess.run(
+    [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
+  )
+  assert r.returncode == 0, r.stderr
+  import cv2
+
+  cap = cv2.VideoCapture(r.stdout.strip().splitlines()[-1])
+  frames = []
+  while True:
+    ok, f = cap.read()
+    if not ok:
+      break
+    frames.append(f)
+  assert len(frames) == 4 and frames[0].shape == (480, 640, 3)
+  assert np.abs(frames[0].astype(int) - frames[3].astype(int)).mean() > 0.5  # the wrist moved
