@@ -14,7 +14,7 @@ for job in "$@"; do
   echo "=== $job" | tee -a "$out/log.txt"
   case $job in
     sim) python3 bench/sim.py --batch 4096 65536 262144 1048576 --steps 50 --out "$out/sim_gpu.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
-    sim_objects) python3 bench/sim.py --batch 262144 --steps 50 --objects cylinder hammer cuboid_real cylinder_real --out "$out/sim_objects_gpu.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
+    sim_objects) python3 bench/sim.py --batch 65536 --steps 50 --objects cylinder hammer cuboid_real cylinder_real --out "$out/sim_objects_gpu.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
     gail|ppo|bc)
       timeout 200 python3 train.py --preset gpu --algo "$job" --target-success 0.95 --no-progress \
         --out "/tmp/run_$job" --cache /tmp/jaxcache 2>&1 | grep -v warp | tee -a "$out/log.txt"
