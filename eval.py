@@ -29,6 +29,7 @@ import pathlib
 import subprocess
 import sys
 import time
+from typing import Any
 
 DEFAULT_CACHE = pathlib.Path.home() / ".cache" / "regrasp_mjx" / "jax"
 GL_ERROR = (
@@ -120,8 +121,8 @@ def choose_gl() -> str | None:
   return GL_ERROR
 
 
-def build(args: argparse.Namespace):
-  """(grid, env config, policy specs) from the flags; raises ValueError for a bad grid."""
+def build(args: argparse.Namespace) -> tuple[Any, Any]:
+  """(Grid, EnvConfig) from the flags; raises ValueError for a bad grid or policy path."""
   from regrasp_mjx import evaluation as ev
   from regrasp_mjx.config import EnvConfig
 
@@ -163,7 +164,7 @@ def render_videos(result, out_dir: pathlib.Path, log=print) -> list[pathlib.Path
         end = int(run.summary["end_step"][p, k])
         ok = "success" if run.summary["grip_step"][p, k] >= 0 else "fail"
         mu, mass, goal = float(run.friction[k]), float(run.mass_g[k]), float(run.goal_mm[k])
-        stem = ev.safe_name(f"{name}_{run.object}_mu{mu:g}_m{mass:g}_g{goal:+.0f}")
+        stem = ev.safe_name(f"{name}_{run.object}_mu{mu:g}_m{mass:g}_g{goal:.0f}mm")
         path = render.render_trial(
           run.object,
           run.qpos[: end + 1, p, r],
@@ -220,9 +221,8 @@ def main(argv=None) -> int:
     except (ImportError, OSError, RuntimeError, AttributeError) as e:
       print(f"error: {GL_ERROR} ({type(e).__name__}: {str(e).splitlines()[0]})", file=sys.stderr)
       return 2
-  print(
-    f"wrote {paths['table']}, {paths['json'].name}, {paths['csv'].name} and plots in {args.out}"
-  )
+  plots = "" if args.no_plots else ", heat maps and trajectory plots"
+  print(f"wrote {paths['table']}, {paths['json'].name}, {paths['csv'].name}{plots} in {args.out}")
   print(f"total wall time {time.perf_counter() - wall0:.1f} s")
   return 0
 

@@ -24,6 +24,11 @@ for job in "$@"; do
         --out "/tmp/run_gail_cold" --cache /tmp/jaxcache_cold_$RANDOM 2>&1 | grep -v warp | tee -a "$out/log.txt"
       cp "/tmp/run_gail_cold/metrics.csv" "$out/metrics_gail_cold.csv" ;;
     brax_ppo) timeout 200 python3 bench/brax_ppo.py --randomize --timesteps 30000000 --out "$out/brax_ppo.json" 2>&1 | grep -v warp | tail -25 | tee -a "$out/log.txt" ;;
+    gail_fast)
+      timeout 200 python3 train.py --preset gpu --algo gail --target-success 0.95 --no-progress \
+        --num-envs 8192 --unroll-length 16 --updates-per-epoch 4 --ppo.update-epochs 4 --eval-envs 500 \
+        --out "/tmp/run_gail_fast" --cache /tmp/jaxcache_fast_$RANDOM 2>&1 | grep -v warp | tee -a "$out/log.txt"
+      cp "/tmp/run_gail_fast/metrics.csv" "$out/metrics_gail_fast.csv" ;;
     gail_again)
       python3 train.py --preset gpu --algo gail --target-success 0.95 --no-progress \
         --out "/tmp/run_gail2" --cache /tmp/jaxcache 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;

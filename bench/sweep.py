@@ -25,7 +25,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def random_policies(n: int = 3, hidden: int = 128):
+def random_policies(n: int = 3, hidden: int = 128) -> list:
+  """Untrained MLPs of the paper's shape standing in for GAIL, PPO and BC policies."""
   from regrasp_mjx import evaluation as ev
 
   out = []

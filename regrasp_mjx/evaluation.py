@@ -31,11 +31,13 @@ import io as _io
 import itertools
 import json
 import math
+import os
 import pathlib
 import re
 import time
 from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+from concurrent.futures import ThreadPoolExecutor
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +46,9 @@ import numpy as np
 from regrasp_mjx import assets, expert, io, mdp
 from regrasp_mjx.config import EnvConfig
 from regrasp_mjx.deploy import policy as np_policy
+
+if TYPE_CHECKING:
+  from regrasp_mjx.env import RegraspEnv
 
 TABLE4_OBJECTS = ("cuboid", "cylinder")
 EXTRA_OBJECTS = ("hammer", "cuboid_real", "cylinder_real")
@@ -767,7 +772,8 @@ class Evaluator:
     self._envs: dict[EnvConfig, Any] = {}
     self._programs: dict[tuple, Any] = {}
 
-  def env(self, cfg: EnvConfig):
+  def env(self, cfg: EnvConfig) -> RegraspEnv:
+    """The (cached) MJX environment of cfg."""
     if cfg not in self._envs:
       # The env imports Brax and MJX (seconds), so importing this module stays cheap for the
       # command line's argument checks.
@@ -776,18 +782,40 @@ class Evaluator:
       self._envs[cfg] = RegraspEnv(cfg)
     return self._envs[cfg]
 
-  def program(self, cfg: EnvConfig, paper_steps: int, args: tuple) -> tuple[Any, float]:
-    """The compiled rollout for these argument shapes, and the seconds compiling took (0 if
-    cached)."""
-    shapes = tuple((tuple(x.shape), str(x.dtype)) for x in jax.tree.leaves(args))
-    key = (cfg, paper_steps, shapes)
-    if key in self._programs:
-      return self._programs[key], 0.0
-    fn = jax.jit(make_rollout(self.env(cfg), paper_steps))
+  @staticmethod
+  def _key(cfg: EnvConfig, paper_steps: int, args: tuple) -> tuple:
+    return (cfg, paper_steps, tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(args)))
+
+  def compile(self, jobs: Sequence[tuple[EnvConfig, int, tuple]]) -> tuple[int, float]:
+    """Compiles the rollouts of (cfg, paper_steps, args) jobs not yet cached; returns how many
+    and the seconds taken (lower + compile, measured exactly).
+
+    The programs are lowered in turn and compiled concurrently: XLA compiles outside the GIL,
+    and each program holds a full MJX step, so with cores to spare this divides the wait.
+    """
+    todo = {}
+    for cfg, steps, args in jobs:
+      key = self._key(cfg, steps, args)
+      if key not in self._programs and key not in todo:
+        todo[key] = (cfg, steps, args)
+    if not todo:
+      return 0, 0.0
+    for cfg, _, _ in todo.values():
+      self.env(cfg)  # host work (MJCF, put_model), not compilation
     t0 = time.perf_counter()
-    compiled = fn.lower(*args).compile()
-    self._programs[key] = compiled
-    return compiled, time.perf_counter() - t0
+    lowered = [
+      jax.jit(make_rollout(self.env(cfg), steps)).lower(*args) for cfg, steps, args in todo.values()
+    ]
+    workers = max(1, min(len(lowered), os.cpu_count() or 1))
+    with ThreadPoolExecutor(workers) as pool:
+      compiled = list(pool.map(lambda lo: lo.compile(), lowered))
+    self._programs.update(zip(todo, compiled, strict=True))
+    return len(todo), time.perf_counter() - t0
+
+  def program(self, cfg: EnvConfig, paper_steps: int, args: tuple) -> Any:
+    """The compiled rollout for these argument shapes (compiled now if not cached)."""
+    self.compile([(cfg, paper_steps, args)])
+    return self._programs[self._key(cfg, paper_steps, args)]
 
   def sweep(
     self,
@@ -807,43 +835,40 @@ class Evaluator:
         f"got {list(grid.goals_mm)}"
       )
     groups = _groups(policies)
-    runs, records = [], []
-    compile_s = run_s = 0.0
-    programs: set = set()
-    compiled_n = 0
+    units = []  # (setting, object, cfg, trial arrays, video trials, [(group, args)])
     for setting in grid.settings:
       for oi, obj in enumerate(grid.objects):
         cfg = _internal_config(base, obj, setting)
         trials = trial_arrays(grid, cfg)
         vk = video_trials(grid, video, oi)
-        parts = []
+        jobs = []
         for group in groups:
           pb = stack_policies([policies[i] for i in group], cfg.obs_size)
-          args = (
-            pb,
-            trials["friction"],
-            trials["mass_g"],
-            trials["goal_mm"],
-            trials["keys"],
-            vk,
+          args = (pb, trials["friction"], trials["mass_g"], trials["goal_mm"], trials["keys"], vk)
+          jobs.append((group, args))
+        units.append((setting, obj, cfg, trials, vk, jobs))
+    all_jobs = [(u[2], base.episode_steps, args) for u in units for _, args in u[5]]
+    n_compiled, compile_s = self.compile(all_jobs)
+    if log and n_compiled:
+      log(f"compiled {n_compiled} programs in {compile_s:.1f} s")
+    runs, records, run_s = [], [], 0.0
+    for setting, obj, cfg, trials, vk, jobs in units:
+      parts = []
+      for group, args in jobs:
+        prog = self.program(cfg, base.episode_steps, args)
+        t0 = time.perf_counter()
+        out = jax.device_get(jax.block_until_ready(prog(*args)))
+        dt = time.perf_counter() - t0
+        run_s += dt
+        parts.append((group, out))
+        if log:
+          log(
+            f"{obj}, {_setting_label(setting)}: {len(group)} policies x "
+            f"{len(trials['friction'])} trials, {int(out.steps)} steps in {dt:.2f} s"
           )
-          prog, c_s = self.program(cfg, base.episode_steps, args)
-          programs.add(id(prog))
-          compiled_n += c_s > 0
-          compile_s += c_s
-          t0 = time.perf_counter()
-          out = jax.device_get(jax.block_until_ready(prog(*args)))
-          run_s += time.perf_counter() - t0
-          parts.append((group, out))
-          if log:
-            what = f"compiled in {c_s:.1f} s, " if c_s else ""
-            log(
-              f"{obj} {_setting_label(setting)}: {len(group)} policies x "
-              f"{len(trials['friction'])} trials, {what}{int(out.steps)} steps"
-            )
-        run = _merge(obj, setting, policies, trials, vk, parts, cfg.ctrl_dt)
-        runs.append(run)
-        records.extend(cell_records(run, grid, policies))
+      run = _merge(obj, setting, policies, trials, vk, parts, cfg.ctrl_dt)
+      runs.append(run)
+      records.extend(cell_records(run, grid, policies))
     return SweepResult(
       records=records,
       runs=runs,
@@ -852,8 +877,8 @@ class Evaluator:
       policies=list(policies),
       compile_s=compile_s,
       run_s=run_s,
-      programs=len(programs),
-      compiled=compiled_n,
+      programs=len({self._key(*j) for j in all_jobs}),
+      compiled=n_compiled,
     )
 
 
@@ -897,12 +922,14 @@ def _setting_label(setting: dict[str, Any]) -> str:
 
 
 # ------------------------------------------------------------------------------- records I/O
-def write_json(path: str | pathlib.Path, records: list[dict], meta: dict | None = None):
+def write_json(
+  path: str | pathlib.Path, records: list[dict], meta: dict | None = None
+) -> pathlib.Path:
   """Writes {"meta": ..., "records": [...]} atomically (undefined values are null)."""
   return io.atomic_write_json(path, {"meta": meta or {}, "records": records})
 
 
-def write_csv(path: str | pathlib.Path, records: list[dict]):
+def write_csv(path: str | pathlib.Path, records: list[dict]) -> pathlib.Path:
   """Writes one row per record; floats as repr (exact), None as an empty field."""
   buf = _io.StringIO()
   w = csv.DictWriter(buf, fieldnames=list(RESULT_FIELDS), lineterminator="\n")

@@ -39,9 +39,10 @@ from regrasp_mjx.sim import RegraspSim
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-# The predictive grip (latency + finger closing) is what makes the hand-built policy succeed at
-# 30 fps / 30 ms; short return timeouts keep trials short (the P law never fully returns).
-FAST = dict(grip_predict_s=0.2, return_timeout_s=0.3, stop_linger_s=0.3)
+# The predictive grip (over the measured latency plus the fingers' 0.15 s) is what makes the
+# hand-built policy succeed at 30 fps / 30 ms; short return timeouts keep trials short (the P
+# law never fully returns).
+FAST = dict(grip_lead_s=0.15, return_timeout_s=0.3, stop_linger_s=0.3)
 
 
 @pytest.fixture(scope="module")
@@ -388,7 +389,7 @@ def test_cli_controller_and_robot_processes(tmp_path, tilt_path):
         "--goals=-40",
         f"--log={tmp_path / 'log.csv'}",
         f"--summary={tmp_path / 'summary.jsonl'}",
-        "--grip-predict-s=0.2",
+        "--grip-lead-s=0.15",
         "--return-timeout-s=0.3",
       ],
       capture_output=True,
@@ -444,6 +445,7 @@ def test_teleoperated_demonstrations_validate_and_replay(tmp_path):
   out = {}
   with teleop.Recorder(cfg, seed=5) as rec:
     th = threading.Thread(target=lambda: out.update(eps=rec.record(2, timeout_s=20.0)))
+    t0 = time.monotonic()
     th.start()
     sim = rec.sim
     with link.UdpEndpoint(peer=rec.address) as glove:
@@ -457,7 +459,10 @@ def test_teleoperated_demonstrations_validate_and_replay(tmp_path):
         time.sleep(0.005)
       fed_back = len(glove.recv(0.0))
     th.join(timeout=5)
+    elapsed = time.monotonic() - t0
   assert not th.is_alive()
+  # Real time: glove packets (every 5 ms) must not speed up the 20 ms ticks.
+  assert rec.counts["ticks"] <= elapsed / cfg.ctrl_dt + 5, (rec.counts, elapsed)
   eps = out["eps"]
   path = teleop.save_demos(tmp_path / "teleop.npz", eps, cfg)
   d = demos.load(path)  # validates again on the way in

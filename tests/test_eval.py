@@ -141,22 +141,25 @@ def test_results_round_trip_through_json_and_csv(swept, tmp_path):
 
 
 def test_bad_grids_rejected_by_the_cli():
+  no_gl = {"MUJOCO_GL": "no-such-backend"}
   cases = {
-    "empty friction axis": ["--friction"],
-    "mass values must be finite and > 0 g, got -5.0": ["--mass", "-5"],
-    "unknown object 'anvil'": ["--objects", "cuboid", "anvil"],
-    "no such run folder, checkpoint or policy file": ["no/such/run"],
+    "empty friction axis": (["--friction"], {}),
+    "mass values must be finite and > 0 g, got -5.0": (["--mass", "-5"], {}),
+    "unknown object 'anvil'": (["--objects", "cuboid", "anvil"], {}),
+    "no such run folder, checkpoint or policy file": (["no/such/run"], {}),
+    "--video needs an OpenGL backend": (["--video", "1", "--objects", "cuboid"], no_gl),
   }
-  # In parallel: each process imports jax (about 2 s) before it checks anything.
+  # In parallel: each process imports jax and mujoco (about 2 s) before it checks anything.
   procs = {
     msg: subprocess.Popen(
       [sys.executable, str(ROOT / "eval.py"), *flags],
       cwd=ROOT,
+      env={**os.environ, **env},
       stdout=subprocess.PIPE,
       stderr=subprocess.PIPE,
       text=True,
     )
-    for msg, flags in cases.items()
+    for msg, (flags, env) in cases.items()
   }
   for msg, proc in procs.items():
     out, err = proc.communicate(timeout=60)

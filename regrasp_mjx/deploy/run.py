@@ -36,8 +36,8 @@ heard from within ``SUBSCRIPTION_S``. A frame is one datagram (at most 65,507 by
   magic "RGFM" | version u16 | reserved u16 | seq u32 | t_capture f64 | t_send f64 |
   n u32 | n bytes of greyscale JPEG | crc32 u32 (of every byte before it)
 
-``t_capture`` is the exposure time in the sender's clock (the same clock on one host). The
-client drops datagrams that fail the checks and frames not newer than the newest it accepted.
+``t_capture`` is the exposure time in the sender's clock; a client adds its
+``clock_offset_s`` (0: one host, the stream's intended use). The client drops datagrams that fail the checks and frames not newer than the newest it accepted.
 
 Imports numpy, OpenCV and the standard library only.
 """
@@ -194,6 +194,8 @@ class UdpFrameSource:
     except OSError:
       self._sock.close()
       raise
+    self.clock_offset_s = 0.0
+    """Client clock minus server clock, added to every frame's ``t_capture``."""
     self._buf = bytearray(MAX_DATAGRAM + 1)
     self._last_sub = -math.inf
     self._newest_t = -math.inf
@@ -245,7 +247,7 @@ class UdpFrameSource:
       return None
     self._newest_t = t_capture
     self.counts["accepted"] += 1
-    return Frame(image, t_capture, seq, self.clock())
+    return Frame(image, t_capture + self.clock_offset_s, seq, self.clock())
 
   def close(self) -> None:
     self._sock.close()
@@ -461,10 +463,11 @@ class ControllerConfig:
   """Feedback or marker older than this: latch STOP."""
   grip_radius_mm: float = 10.0
   """Grip once the estimate is this close to the goal (the paper's done condition)."""
-  grip_predict_s: float = 0.0
-  """Grip on the estimate extrapolated this far past its exposure with the estimated velocity
-  (0: the paper's rule, the estimate itself). Latency plus finger closing time compensates
-  both; see docs/DEPLOY_LOOP.md."""
+  grip_lead_s: float = 0.0
+  """0: grip on the estimate itself (the paper's rule). > 0: grip on where the object will be
+  this long from now, extrapolated with the estimated velocity over the frame's measured age
+  plus the lead; the fingers' closing time (0.15 s) as lead compensates latency and closing
+  (docs/DEPLOY_LOOP.md)."""
   grip_s: float = 0.3
   """Hold the wrist this long after the grip command while the fingers close."""
   approach_timeout_s: float = 3.0
@@ -482,7 +485,9 @@ class ControllerConfig:
   reset_retry_s: float = 0.1
   """Resend an unACKed RESET after this."""
   clock_offset_s: float | None = 0.0
-  """Robot clock minus controller clock; 0 on one host, None: the receiver's estimate."""
+  """Controller clock minus robot clock (receiver minus sender, as ``protocol.Receiver``
+  takes it): 0 on one host; None: the receiver's estimate, which includes the smallest
+  latency seen, so a constant latency then goes unseen (docs/PROTOCOL.md)."""
 
   def __post_init__(self):
     for name in ("ctrl_dt_s", "max_rate_rad_s", "reset_timeout_s", "reset_retry_s"):
@@ -493,8 +498,8 @@ class ControllerConfig:
     for name in ("grip_radius_mm", "grip_s", "approach_timeout_s", "return_tol_rad"):
       if not getattr(self, name) > 0:
         raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-    if self.grip_predict_s < 0 or self.return_timeout_s < 0 or self.stop_linger_s < 0:
-      raise ValueError("grip_predict_s, return_timeout_s and stop_linger_s must be >= 0")
+    if self.grip_lead_s < 0 or self.return_timeout_s < 0 or self.stop_linger_s < 0:
+      raise ValueError("grip_lead_s, return_timeout_s and stop_linger_s must be >= 0")
 
 
 class Phase:
@@ -687,7 +692,7 @@ class Controller:
         # Feedback sent before the robot's ACK of this trial's RESET belongs to the last trial.
         if self._min_seq is not None and not protocol.seq_newer(msg.seq, self._min_seq):
           continue
-        t_meas = msg.t_send - self._offset()
+        t_meas = msg.t_send + self._offset()
         if self._fb is None or t_meas >= self._fb.t_meas:
           self._fb = _Feedback(
             body.wrist_angle_rad,
@@ -780,7 +785,7 @@ class Controller:
       )
     # Everything the robot measured before its ACK describes the previous trial.
     self._min_seq = ack.seq
-    self._min_capture = ack.t_send - self._offset()
+    self._min_capture = ack.t_send + self._offset()
     self._fb, self._marker = None, None
     self.estimator.reset()
     self.safety = self._new_safety()
@@ -825,7 +830,9 @@ class Controller:
         stop_reason = self.safety.watchdog.stop_reason or ""
       elif phase == Phase.APPROACH:
         if fresh and start_rad is not None:
-          predicted = mk.pos_mm + mk.vel_mm_s * cfg.grip_predict_s
+          predicted = mk.pos_mm
+          if cfg.grip_lead_s > 0:
+            predicted += mk.vel_mm_s * (now - mk.t_capture + cfg.grip_lead_s)
           if abs(predicted - goal_mm) <= cfg.grip_radius_mm:
             phase, grip, t_grip, t_phase = Phase.GRIP, 1.0, now, now
             target = float(np.clip(angle, -self.pd.limit_rad, self.pd.limit_rad))
@@ -1004,7 +1011,12 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--max-rate", type=float, default=d.max_rate_rad_s, help="rad/s")
   p.add_argument("--hold-s", type=float, default=d.hold_s)
   p.add_argument("--stop-s", type=float, default=d.stop_s)
-  p.add_argument("--grip-predict-s", type=float, default=d.grip_predict_s)
+  p.add_argument(
+    "--grip-lead-s",
+    type=float,
+    default=d.grip_lead_s,
+    help="grip on the position predicted this far ahead (0: on the estimate, the paper's rule)",
+  )
   p.add_argument("--grip-s", type=float, default=d.grip_s)
   p.add_argument("--approach-timeout-s", type=float, default=d.approach_timeout_s)
   p.add_argument("--return-timeout-s", type=float, default=d.return_timeout_s)
@@ -1012,7 +1024,7 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument(
     "--clock-offset-s",
     default="0",
-    help="robot minus controller clock, s; 0 on one host (default), 'auto' to estimate",
+    help="controller minus robot clock, s: 0 on one host (default), 'auto' to estimate it",
   )
   p.add_argument("--realtime-factor", type=float, default=1.0, help="must match the robot's")
   p.add_argument("--camera-fps", type=float, default=30.0, help="pace of file camera sources")
@@ -1046,7 +1058,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       max_rate_rad_s=args.max_rate,
       hold_s=args.hold_s,
       stop_s=args.stop_s,
-      grip_predict_s=args.grip_predict_s,
+      grip_lead_s=args.grip_lead_s,
       grip_s=args.grip_s,
       approach_timeout_s=args.approach_timeout_s,
       return_timeout_s=args.return_timeout_s,
@@ -1077,6 +1089,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   log = CsvLog(args.log) if args.log else None
   summary = open(args.summary, "w") if args.summary else None  # noqa: SIM115
   cam = open_camera(args.camera, clock=clock, fps=args.camera_fps)
+  if isinstance(cam, UdpFrameSource) and offset is not None:
+    cam.clock_offset_s = offset
   code = 0
   try:
     with link.UdpEndpoint(peer=robot, receiver=receiver, wrap=wrap, clock=clock) as ep:

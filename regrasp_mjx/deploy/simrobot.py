@@ -93,7 +93,8 @@ class SimRobotConfig:
   max_object_mm: float = 60.0
   """RESETs placing the object farther than this are refused."""
   clock_offset_s: float | None = 0.0
-  """Controller clock minus robot clock for the age of COMMANDs; 0 on one host, None: estimate."""
+  """Robot clock minus controller clock (receiver minus sender) for the age of COMMANDs: 0 on
+  one host; None: estimate it."""
 
   def __post_init__(self):
     if not (self.camera_fps > 0 and self.camera_latency_s >= 0):

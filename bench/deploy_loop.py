@@ -1,0 +1,292 @@
+"""Closed-loop acceptance bench: controller and simulated robot as two processes over loopback UDP.
+
+  python bench/deploy_loop.py --policy policies/gail_cuboid.npz --object cuboid --trials 50 \\
+    --camera-fps 30 --camera-latency-ms 30
+
+For each grip rule in ``--grip-lead-s`` (0: grip on the estimate, the paper's rule; 0.15: grip
+on the position predicted over the measured latency plus the fingers' closing time), it runs
+``python -m regrasp_mjx.deploy.simrobot`` and ``python -m regrasp_mjx.deploy.run`` as separate
+processes (pinned to cores 1 and 0 with ``taskset`` when available), ``--trials`` random-goal
+trials at the given camera rate and latency, then ``--grid-trials`` trials per cell of
+``--grid-fps`` x ``--grid-latency-ms``. It prints the success rates (the controller's own,
+from its estimates, and the truth from the simulated robot's trial log), a table of true
+success against camera rate and latency, and the controller's loop time (median and 99th
+percentile of the compute spent per control tick: the tick itself plus decoding and
+estimating the frames that arrived since the previous one) from the headline run's CSV log.
+Results go to ``--out`` as JSON. ``--realtime-factor`` > 1 runs both processes on a clock
+that much faster than the wall (loop times are then still wall seconds, but rendering and
+estimating take a larger share of each simulated second, so latencies grow).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import json
+import os
+import pathlib
+import platform
+import select
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+
+def _pinned(cmd: list[str], core: int | None) -> list[str]:
+  if core is None or shutil.which("taskset") is None:
+    return cmd
+  return ["taskset", "-c", str(core), *cmd]
+
+
+def run_cell(
+  args, *, fps: float, latency_ms: float, trials: int, lead: float, work: pathlib.Path
+) -> dict:
+  """One configuration: ``trials`` trials; returns rates, errors and loop-time statistics."""
+  work.mkdir(parents=True, exist_ok=True)
+  pin = args.pin
+  k = args.realtime_factor
+  robot_cmd = [
+    sys.executable,
+    "-m",
+    "regrasp_mjx.deploy.simrobot",
+    "--port=0",
+    "--camera-port=0",
+    f"--object={args.object}",
+    f"--camera-fps={fps}",
+    f"--camera-latency-ms={latency_ms}",
+    f"--seed={args.seed}",
+    f"--realtime-factor={k}",
+    f"--write-setup={work}",
+    f"--trial-log={work / 'truth.csv'}",
+    f"--duration-s={trials * 12 + 60}",
+  ]
+  if args.friction:
+    robot_cmd.append(f"--friction={args.friction}")
+  if args.mass_g:
+    robot_cmd.append(f"--mass-g={args.mass_g}")
+  robot = subprocess.Popen(
+    _pinned(robot_cmd, 1 if pin else None),
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+    env=ENV,
+  )
+  try:
+    ready, _, _ = select.select([robot.stdout], [], [], 60)
+    if not ready:
+      raise RuntimeError("simrobot did not start")
+    parts = robot.stdout.readline().split()
+    addr, cam = parts[2], parts[4]
+    ctrl_cmd = [
+      sys.executable,
+      "-m",
+      "regrasp_mjx.deploy.run",
+      f"--policy={args.policy}",
+      f"--robot={addr}",
+      f"--camera=udp:{cam}",
+      f"--calibration={work / 'camera.json'}",
+      f"--marker={work / 'marker.json'}",
+      f"--trials={trials}",
+      f"--seed={args.seed}",
+      f"--log={work / 'log.csv'}",
+      f"--summary={work / 'summary.jsonl'}",
+      f"--kp={args.kp}",
+      f"--grip-lead-s={lead}",
+      f"--realtime-factor={k}",
+      "--reset-after-stop",
+    ]
+    t0 = time.monotonic()
+    ctrl = subprocess.run(
+      _pinned(ctrl_cmd, 0 if pin else None),
+      capture_output=True,
+      text=True,
+      env=ENV,
+      timeout=trials * 12 / k + 120,
+    )
+    wall = time.monotonic() - t0
+    if ctrl.returncode != 0:
+      raise RuntimeError(f"controller exit {ctrl.returncode}: {ctrl.stderr[-2000:]}")
+  finally:
+    robot.send_signal(signal.SIGTERM)
+    try:
+      robot.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+      robot.kill()
+      robot.communicate()
+  summaries = [json.loads(line) for line in (work / "summary.jsonl").read_text().splitlines()]
+  with open(work / "truth.csv") as f:
+    truth = list(csv.DictReader(f))
+  with open(work / "log.csv") as f:
+    rows = list(csv.DictReader(f))
+  return stats(summaries, truth, rows) | {
+    "fps": fps,
+    "latency_ms": latency_ms,
+    "grip_lead_s": lead,
+    "trials": trials,
+    "wall_s": wall,
+  }
+
+
+def _f(rows, key) -> np.ndarray:
+  return np.array([float(r[key]) for r in rows])
+
+
+def stats(summaries: list[dict], truth: list[dict], rows: list[dict]) -> dict:
+  """Rates and errors per cell; loop times in wall seconds."""
+  n = len(summaries)
+  if len(truth) != n:  # one truth row per RESET that started a trial; a mismatch is a bug
+    raise RuntimeError(f"{n} trial summaries but {len(truth)} truth rows")
+  true_ok = np.array([t["success"] == "True" for t in truth[:n]])
+  gripped = np.array([t["gripped"] == "True" for t in truth[:n]])
+  err = _f(truth[:n], "final_error_mm")
+  over = _f(truth[:n], "overshoot_mm")
+  loop = _f(rows, "tick_s") + _f(rows, "frame_s")
+  tick = _f(rows, "tick_s")
+  nf = _f(rows, "frames")
+  per_frame = _f(rows, "frame_s")[nf > 0] / nf[nf > 0]
+  lat = _f(rows, "frame_latency_s")
+  tg = [s["time_to_grip_s"] for s in summaries if s["gripped"]]
+  return {
+    "success": float(np.mean([s["success"] for s in summaries])),
+    "true_success": float(true_ok.mean()),
+    "gripped": float(gripped.mean()),
+    "stopped": int(sum(s["outcome"] == "stopped" for s in summaries)),
+    "true_final_error_mm_median": float(np.median(err)),
+    "true_overshoot_mm_mean": float(over.mean()),
+    "time_to_grip_s_mean": float(np.mean(tg)) if tg else float("nan"),
+    "estimate_vs_truth_mm_median": float(
+      np.nanmedian(
+        [
+          abs(s["final_error_mm"] - float(t["final_error_mm"]))
+          for s, t in zip(summaries, truth, strict=True)
+        ]
+      )
+    ),
+    "loop_ms_median": float(np.median(loop) * 1e3),
+    "loop_ms_p99": float(np.percentile(loop, 99) * 1e3),
+    "tick_ms_median": float(np.median(tick) * 1e3),
+    "tick_ms_p99": float(np.percentile(tick, 99) * 1e3),
+    "frame_ms_median": float(np.median(per_frame) * 1e3) if per_frame.size else float("nan"),
+    "frame_ms_p99": float(np.percentile(per_frame, 99) * 1e3) if per_frame.size else float("nan"),
+    "frame_latency_ms_median": float(np.nanmedian(lat) * 1e3),
+    "hold_ticks_frac": float(np.mean([r["mode"] == "hold" for r in rows])),
+    "ticks": len(rows),
+  }
+
+
+def _floats(text: str) -> list[float]:
+  return [float(v) for v in text.split(",") if v.strip()]
+
+
+def main(argv: list[str] | None = None) -> int:
+  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  p.add_argument("--policy", required=True)
+  p.add_argument("--object", default="cuboid")
+  p.add_argument("--trials", type=int, default=50)
+  p.add_argument("--camera-fps", type=float, default=30.0)
+  p.add_argument("--camera-latency-ms", type=float, default=30.0)
+  p.add_argument("--grid-fps", default="15,30,60")
+  p.add_argument("--grid-latency-ms", default="0,30,60")
+  p.add_argument("--grid-trials", type=int, default=10, help="per cell; 0 skips the grid")
+  p.add_argument("--grip-lead-s", default="0,0.15", help="grip rules to compare")
+  p.add_argument("--kp", type=float, default=0.1)
+  p.add_argument("--friction", help="LO,HI per-trial friction (default nominal)")
+  p.add_argument("--mass-g", help="LO,HI per-trial mass (default nominal)")
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--realtime-factor", type=float, default=1.0)
+  p.add_argument("--no-pin", dest="pin", action="store_false", help="do not pin to cores 0, 1")
+  p.add_argument("--out", default=str(REPO / "bench" / "results" / "deploy_loop.json"))
+  args = p.parse_args(argv)
+  args.policy = str(pathlib.Path(args.policy).resolve())
+  leads = _floats(args.grip_lead_s)
+  result = {
+    "command": " ".join(["python", "bench/deploy_loop.py", *(argv or sys.argv[1:])]),
+    "date": datetime.date.today().isoformat(),
+    "host": {"machine": platform.machine(), "processor": _cpu_name(), "cores": os.cpu_count()},
+    "python": platform.python_version(),
+    "load_average_start": os.getloadavg(),
+    "headline": [],
+    "grid": [],
+  }
+  with tempfile.TemporaryDirectory() as tmp:
+    tmp = pathlib.Path(tmp)
+    for lead in leads:
+      c = run_cell(
+        args,
+        fps=args.camera_fps,
+        latency_ms=args.camera_latency_ms,
+        trials=args.trials,
+        lead=lead,
+        work=tmp / f"headline_{lead}",
+      )
+      result["headline"].append(c)
+      print(
+        f"grip lead {lead:g} s, {args.camera_fps:g} fps, {args.camera_latency_ms:g} ms: "
+        f"success {c['true_success']:.2f} (controller's estimate {c['success']:.2f}, "
+        f"gripped {c['gripped']:.2f}) over {c['trials']} trials; final error median "
+        f"{c['true_final_error_mm_median']:.1f} mm, overshoot mean {c['true_overshoot_mm_mean']:.1f} "
+        f"mm; loop {c['loop_ms_median']:.2f} ms median, {c['loop_ms_p99']:.2f} ms p99 "
+        f"(tick {c['tick_ms_median']:.3f}/{c['tick_ms_p99']:.3f}, frame "
+        f"{c['frame_ms_median']:.2f}/{c['frame_ms_p99']:.2f}); frame latency "
+        f"{c['frame_latency_ms_median']:.1f} ms; {c['wall_s']:.0f} s",
+        flush=True,
+      )
+    if args.grid_trials > 0:
+      fpss, lats = _floats(args.grid_fps), _floats(args.grid_latency_ms)
+      for lead in leads:
+        for fps in fpss:
+          for lat in lats:
+            c = run_cell(
+              args,
+              fps=fps,
+              latency_ms=lat,
+              trials=args.grid_trials,
+              lead=lead,
+              work=tmp / f"grid_{lead}_{fps}_{lat}",
+            )
+            result["grid"].append(c)
+            print(
+              f"  lead {lead:g} s {fps:g} fps {lat:g} ms: success {c['true_success']:.2f} "
+              f"(gripped {c['gripped']:.2f}, overshoot {c['true_overshoot_mm_mean']:.1f} mm, "
+              f"latency {c['frame_latency_ms_median']:.0f} ms)",
+              flush=True,
+            )
+        print(f"\ntrue success, grip lead {lead:g} s ({args.grid_trials} trials per cell)")
+        print("| fps \\ latency | " + " | ".join(f"{v:g} ms" for v in lats) + " |")
+        print("|---|" + "---|" * len(lats))
+        for fps in fpss:
+          cells = [
+            g
+            for g in result["grid"]
+            if g["grip_lead_s"] == lead and g["fps"] == fps and g["latency_ms"] in lats
+          ]
+          print(f"| {fps:g} | " + " | ".join(f"{g['true_success']:.2f}" for g in cells) + " |")
+  result["load_average_end"] = os.getloadavg()
+  out = pathlib.Path(args.out)
+  out.parent.mkdir(parents=True, exist_ok=True)
+  out.write_text(json.dumps(result, indent=2) + "\n")
+  print(f"wrote {out}")
+  return 0
+
+
+def _cpu_name() -> str:
+  try:
+    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+      if line.startswith("model name"):
+        return line.split(":", 1)[1].strip()
+  except OSError:
+    pass
+  return platform.processor()
+
+
+if __name__ == "__main__":
+  sys.exit(main())
