@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import platform
 import time
@@ -119,6 +120,9 @@ def main() -> None:
       "jax": jax.__version__,
       "python": platform.python_version(),
       "date": time.strftime("%Y-%m-%d"),
+      "cpu_count": os.cpu_count(),
+      # A shared machine's other work slows both compile and run: record how busy it was.
+      "load_avg_1min_at_end": round(os.getloadavg()[0], 2),
       "grid": grid.to_dict(),
       "policies": [q.name for q in policies],
     }

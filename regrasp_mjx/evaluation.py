@@ -5,7 +5,8 @@ observation noise, observation delay: static ``EnvConfig`` fields that change th
 program) in ONE jitted program, vmapped over (policy, friction, mass, trial); friction, mass,
 goal and the noise key are traced inputs, so every grid of the same shape reuses the program.
 ``Evaluator`` caches the compiled programs per (env config, batch shape, policy parameter
-shapes); its ``sweep`` returns per-trial outcomes and per-cell records.
+shapes), compiling the programs a sweep lacks concurrently; ``sweep`` returns per-trial
+outcomes and per-cell records.
 
 Policies run inside the program as a pure-jnp MLP (ReLU hidden layers, greedy argmax over the
 logits) from the numpy policy format (``regrasp_mjx.deploy.policy``); the scripted expert
@@ -482,9 +483,12 @@ class TrialSummary(NamedTuple):
 
 
 class RolloutOutput(NamedTuple):
+  """What one rollout program returns; T = episode_steps + settle_steps."""
+
   summary: TrialSummary
   object_mm: jax.Array
-  """True O_p per control step, [T + 1, B] (index 0: the reset state), frozen after the end."""
+  """True O_p per control step, [T + 1, B] (index 0: the reset state); constant after a trial's
+  end, zero after the loop's last step."""
   wrist_rad: jax.Array
   """W_p per control step, [T + 1, B]."""
   qpos: jax.Array
@@ -1190,6 +1194,7 @@ def plot_trajectories(
   out_dir = pathlib.Path(out_dir)
   runs = [r for r in result.runs if r.setting == result.grid.settings[0]]
   ks = example_trials(result.grid, n)
+  after = result.grid.success_after_grip
   paths = []
   for p, pol in enumerate(result.policies):
     fig, axes = plt.subplots(
@@ -1209,7 +1214,8 @@ def plot_trajectories(
         ax2 = ax.twinx()
         ax2.plot(t, run.wrist_rad[: end + 1, p, k], color="tab:red", lw=1, label="wrist W_p")
         ax2.set_ylabel("rad", color="tab:red")
-        ok = "success" if grip >= 0 else "fail"
+        won = run.summary["settled_success"][p, k] if after else grip >= 0
+        ok = "success" if won else "fail"
         ax.set_title(f"{run.object}, mu {run.friction[k]:g}, {run.mass_g[k]:g} g: {ok}", fontsize=9)
         if ri == len(runs) - 1:
           ax.set_xlabel("time s")

@@ -32,3 +32,65 @@ def cuboid_env():
 @pytest.fixture(scope="session")
 def jit_step(cuboid_env):
   return jax.jit(cuboid_env.step_task)
+
+
+# One batched MJX program serves the physics, randomization and twin tests: each case starts at
+# a wrist angle (held there by the servo target) and plays an action sequence.
+TRAJ_STEPS = 150
+FAR_MM = 1000.0  # goals out of reach: the grip never closes during the holds
+TWIN_ACTIONS = [1] * 38 + [0] * 22 + [2] * 20  # tilt, hold (slides), tilt back
+
+
+def _cases():
+  import numpy as np
+
+  cases = {}
+  for mu in (0.1, 0.3, 0.5):
+    for d, name in ((-0.05, "below"), (0.05, "above")):
+      cases[f"hold_{name}_{mu}"] = (np.arctan(mu) + d, mu, 156.0, FAR_MM, [0] * TRAJ_STEPS)
+  for mu in (0.1, 0.5):
+    for mass in (100.0, 200.0):
+      cases[f"vary_{mu}_{mass:.0f}"] = (0.25, mu, mass, FAR_MM, [0] * TRAJ_STEPS)
+  twin = TWIN_ACTIONS + [0] * (TRAJ_STEPS - len(TWIN_ACTIONS))
+  cases["twin"] = (0.0, 0.3, 156.0, -FAR_MM, twin)
+  return cases
+
+
+@pytest.fixture(scope="session")
+def mjx_trajectories(cuboid_env):
+  """{case: (object_mm [T], wrist_rad [T])} for the cases of _cases(), one compiled program."""
+  import jax.numpy as jnp
+  import numpy as np
+
+  env = cuboid_env
+  cases = _cases()
+  theta, mu, mass, goal, actions = (np.array(v) for v in zip(*cases.values(), strict=True))
+
+  def play(theta, mu, mass, goal, acts, key):
+    task = env.reset_task(key, friction=mu, mass_g=mass, goal_mm=goal)
+    q = task.data.qpos.at[env.ids.wrist_qpos].set(theta)
+    task = task.replace(data=task.data.replace(qpos=q), wrist_target=theta.astype(jnp.float32))
+
+    def body(t, a):
+      t, *_ = env.step_task(t, a)
+      return t, (env.object_mm(t), env.wrist_rad(t))
+
+    return jax.lax.scan(body, task, acts)[1]
+
+  f = jax.jit(jax.vmap(play, in_axes=(0, 0, 0, 0, 0, None)))
+  ys, ws = f(
+    jnp.asarray(theta, jnp.float32),
+    jnp.asarray(mu, jnp.float32),
+    jnp.asarray(mass, jnp.float32),
+    jnp.asarray(goal, jnp.float32),
+    jnp.asarray(actions, jnp.int32),
+    jax.random.PRNGKey(0),
+  )
+  ys, ws = np.asarray(ys), np.asarray(ws)
+  return {k: (ys[i], ws[i]) for i, k in enumerate(cases)}
+
+
+@pytest.fixture(scope="session")
+def vstep(cuboid_env):
+  """The vmapped, jitted control step, shared by tests that step a small batch of 4."""
+  return jax.jit(jax.vmap(cuboid_env.step_task))

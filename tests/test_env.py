@@ -13,27 +13,17 @@ from regrasp_mjx.config import EnvConfig
 from regrasp_mjx.env import RegraspEnv
 
 
-def test_friction_and_mass_vary_within_one_batch(cuboid_env):
-  """In one vmapped program, mu 0.1 slides at 0.25 rad while mu 0.5 sticks."""
-  env = cuboid_env
-
-  def hold(mu, mass, key):
-    task = env.reset_task(key, friction=mu, mass_g=mass, goal_mm=1000.0)
-    q = task.data.qpos.at[env.ids.wrist_qpos].set(0.25)
-    task = task.replace(data=task.data.replace(qpos=q), wrist_target=jnp.float32(0.25))
-    task = jax.lax.fori_loop(0, 25, lambda _, t: env.step_task(t, 0)[0], task)
-    return env.object_mm(task), env.model(task).body_mass[env.ids.object_body]
-
-  mus = jnp.array([0.1, 0.5, 0.1, 0.5])
-  masses = jnp.array([100.0, 100.0, 200.0, 200.0])
-  y, body_mass = jax.jit(jax.vmap(hold, in_axes=(0, 0, None)))(mus, masses, jax.random.PRNGKey(0))
-  y = np.array(y)
-  assert y[0] < -20 and y[2] < -20, y  # slides (towards -y for a positive wrist angle)
-  assert abs(y[1]) < 1 and abs(y[3]) < 1, y
+def test_friction_and_mass_vary_within_one_batch(cuboid_env, mjx_trajectories):
+  """In one vmapped program, mu 0.1 slides at 0.25 rad while mu 0.5 sticks, at 100 and 200 g."""
+  y = {k: mjx_trajectories[k][0][24] for k in mjx_trajectories if k.startswith("vary_")}
+  assert y["vary_0.1_100"] < -20 and y["vary_0.1_200"] < -20, y  # slides towards -y
+  assert abs(y["vary_0.5_100"]) < 1 and abs(y["vary_0.5_200"]) < 1, y
   # Coulomb sliding does not depend on mass: the two mu-0.1 objects slide alike, up to the
   # soft wrist servo deflecting more under the heavier load (measured 2.5%).
-  assert y[0] == pytest.approx(y[2], rel=0.05)
-  np.testing.assert_allclose(np.array(body_mass), masses / 1000, rtol=1e-6)
+  assert y["vary_0.1_100"] == pytest.approx(y["vary_0.1_200"], rel=0.05)
+  env = cuboid_env
+  task = env.reset_task(jax.random.PRNGKey(0), friction=0.5, mass_g=200.0)
+  np.testing.assert_allclose(float(env.model(task).body_mass[env.ids.object_body]), 0.2, rtol=1e-6)
 
 
 def test_inertia_follows_mass():
@@ -51,13 +41,13 @@ def test_inertia_follows_mass():
     np.testing.assert_allclose(np.array(c), a, rtol=1e-5)
 
 
-def test_nonfinite_state_ends_episode_with_finite_reward(cuboid_env, jit_step):
+def test_nonfinite_state_ends_episode_with_finite_reward(cuboid_env, vstep):
   env = cuboid_env
   keys = jax.random.split(jax.random.PRNGKey(1), 4)
   tasks = jax.vmap(env.reset_task)(keys)
   qvel = tasks.data.qvel.at[2, 0].set(jnp.nan)
   tasks = tasks.replace(data=tasks.data.replace(qvel=qvel))
-  tasks, reward, done, metrics = jax.jit(jax.vmap(env.step_task))(tasks, jnp.zeros(4, jnp.int32))
+  tasks, reward, done, metrics = vstep(tasks, jnp.zeros(4, jnp.int32))
   assert np.isfinite(np.array(reward)).all()
   np.testing.assert_array_equal(np.array(done), [0, 0, 1, 0])
   np.testing.assert_array_equal(np.array(metrics["nonfinite"]), [0, 0, 1, 0])

@@ -102,23 +102,28 @@ def test_config_rejects_bad_values(kwargs, msg):
     EnvConfig(**kwargs)
 
 
-def test_mjx_step_on_a_hand_built_state(cuboid_env, jit_step):
-  """Reward and observation of the jitted MJX step for an object placed by hand."""
+def test_mjx_step_on_a_hand_built_state(cuboid_env, vstep):
+  """Reward and observation of the jitted MJX step for objects placed by hand (batch of 4)."""
   import jax
 
   env = cuboid_env
-  task = env.reset_task(jax.random.PRNGKey(0), friction=0.3, mass_g=156.0, goal_mm=40.0)
-  q = task.data.qpos.at[env.ids.object_y_qpos].set(0.005)  # O_p = 5 mm, level wrist: stays
-  task = task.replace(data=task.data.replace(qpos=q))
-  task, reward, done, metrics = jit_step(task, jnp.int32(1))
-  o = float(env.object_mm(task))
-  assert o == pytest.approx(5.0, abs=0.1)
-  assert float(reward) == pytest.approx(-(40.0 - o), abs=1e-3)
-  assert float(done) == 0.0 and float(task.wrist_target) == pytest.approx(0.01)
-  obs = np.array(env._observe(task))
-  np.testing.assert_allclose(obs[1:], [o, 40.0, 40.0 - o], atol=1e-3)
-  # The same object 195 mm past the goal side is dropped: reward -10000 and done.
-  q = task.data.qpos.at[env.ids.object_y_qpos].set(-0.165)
-  task = task.replace(data=task.data.replace(qpos=q))
-  _, reward, done, metrics = jit_step(task, jnp.int32(0))
-  assert float(reward) == -10000.0 and float(done) == 1.0 and float(metrics["dropped"]) == 1.0
+  tasks = jax.vmap(lambda k: env.reset_task(k, friction=0.3, mass_g=156.0, goal_mm=40.0))(
+    jax.random.split(jax.random.PRNGKey(0), 4)
+  )
+  # O_p = 5 mm (level wrist: it stays) and -165 mm (205 mm from the goal: dropped).
+  y = jnp.array([0.005, 0.005, -0.165, 0.005])
+  tasks = tasks.replace(
+    data=tasks.data.replace(qpos=tasks.data.qpos.at[:, env.ids.object_y_qpos].set(y))
+  )
+  tasks, reward, done, metrics = vstep(tasks, jnp.array([1, 0, 0, 2], jnp.int32))
+  o = np.array(jax.vmap(env.object_mm)(tasks))
+  assert o[0] == pytest.approx(5.0, abs=0.1)
+  assert float(reward[0]) == pytest.approx(-(40.0 - o[0]), abs=1e-3)
+  assert float(done[0]) == 0.0
+  np.testing.assert_allclose(np.array(tasks.wrist_target), [0.01, 0.0, 0.0, -0.01], atol=1e-7)
+  obs = np.array(jax.vmap(env._observe)(tasks))
+  np.testing.assert_allclose(obs[0, 1:], [o[0], 40.0, 40.0 - o[0]], atol=1e-3)
+  # Dropped: reward -(1 - 1) * 205 - 10000 * 1 = -10000, done.
+  assert (
+    float(reward[2]) == -10000.0 and float(done[2]) == 1.0 and float(metrics["dropped"][2]) == 1.0
+  )

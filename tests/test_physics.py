@@ -6,8 +6,6 @@ with an acceleration within 10% of g (sin(theta) - mu cos(theta)). theta is the 
 servo actually holds (a soft servo deflects by about 3 mrad under the object's load).
 """
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -30,43 +28,17 @@ def _fit_acceleration(t, y_mm, wrist, mu):
   return -2 * c[0], G * (np.sin(theta) - mu * np.cos(theta))
 
 
-@pytest.fixture(scope="module")
-def mjx_holds(cuboid_env):
-  env = cuboid_env
-
-  def hold(theta, mu, key):
-    task = env.reset_task(key, friction=mu, mass_g=156.0, goal_mm=FAR_MM)
-    q = task.data.qpos.at[env.ids.wrist_qpos].set(theta)
-    task = task.replace(data=task.data.replace(qpos=q), wrist_target=theta)
-
-    def body(t, _):
-      t, *_ = env.step_task(t, 0)
-      return t, (env.object_mm(t), env.wrist_rad(t))
-
-    return jax.lax.scan(body, task, None, length=STEPS)[1]
-
-  thetas, mus = [], []
-  for mu in MUS:
-    for d in (-0.05, 0.05):
-      thetas.append(np.arctan(mu) + d)
-      mus.append(mu)
-  ys, ws = jax.jit(jax.vmap(hold, in_axes=(0, 0, None)))(
-    jnp.array(thetas), jnp.array(mus), jax.random.PRNGKey(0)
-  )
-  return np.array(thetas), np.array(mus), np.array(ys), np.array(ws)
-
-
-def test_mjx_stiction_and_sliding(mjx_holds):
-  thetas, mus, ys, ws = mjx_holds
+def test_mjx_stiction_and_sliding(mjx_trajectories):
   t = np.arange(1, STEPS + 1) * 0.02
-  for i in range(len(thetas)):
-    moved = np.abs(ys[i] - 0.0).max()
-    if i % 2 == 0:
-      assert moved < 1.0, f"mu {mus[i]}: crept {moved:.3f} mm below the friction angle"
-    else:
-      assert moved > 50.0, f"mu {mus[i]}: slid only {moved:.1f} mm above the friction angle"
-      a, a_ref = _fit_acceleration(t, ys[i], ws[i], mus[i])
-      assert a == pytest.approx(a_ref, rel=0.10), f"mu {mus[i]}: a {a:.3f} vs {a_ref:.3f}"
+  for mu in MUS:
+    y, _ = mjx_trajectories[f"hold_below_{mu}"]
+    assert np.abs(y).max() < 1.0, (
+      f"mu {mu}: crept {np.abs(y).max():.3f} mm below the friction angle"
+    )
+    y, w = mjx_trajectories[f"hold_above_{mu}"]
+    assert np.abs(y).max() > 50.0, f"mu {mu}: slid only {np.abs(y).max():.1f} mm above it"
+    a, a_ref = _fit_acceleration(t, y, w, mu)
+    assert a == pytest.approx(a_ref, rel=0.10), f"mu {mu}: a {a:.3f} vs {a_ref:.3f}"
 
 
 @pytest.mark.parametrize("mu", MUS)

@@ -352,7 +352,15 @@ def test_atheris_fuzz_decode(tmp_path):
   root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
   env = dict(os.environ, PYTHONPATH=root)
   res = subprocess.run(
-    [sys.executable, str(script), "-runs=50000", "-max_total_time=10", "-max_len=128", "-seed=1"],
+    [
+      sys.executable,
+      str(script),
+      "-runs=50000",
+      "-max_total_time=10",
+      "-max_len=128",
+      "-seed=1",
+      "-rss_limit_mb=4096",
+    ],
     env=env,
     capture_output=True,
     timeout=60,

@@ -5,33 +5,20 @@ sliding. The two differ in solver line-search iterations (10 in MJX, 50 in C, wh
 with fewer) and in float32 vs float64, so breakaway can shift by a step.
 """
 
-import jax
-import jax.numpy as jnp
 import numpy as np
+from conftest import TWIN_ACTIONS
 
 from regrasp_mjx.config import EnvConfig
 from regrasp_mjx.sim import RegraspSim
 
-ACTIONS = np.array([1] * 38 + [0] * 22 + [2] * 20, np.int32)  # tilt, hold (slides), tilt back
 
-
-def test_mjx_matches_mujoco_c(cuboid_env):
-  env = cuboid_env
-
-  def rollout(key):
-    task = env.reset_task(key, friction=0.3, mass_g=156.0, goal_mm=-1000.0)
-
-    def body(t, a):
-      t, *_ = env.step_task(t, a)
-      return t, (env.object_mm(t), env.wrist_rad(t))
-
-    return jax.lax.scan(body, task, jnp.asarray(ACTIONS))[1]
-
-  y_mjx, w_mjx = map(np.array, jax.jit(rollout)(jax.random.PRNGKey(0)))
+def test_mjx_matches_mujoco_c(mjx_trajectories):
+  n = len(TWIN_ACTIONS)
+  y_mjx, w_mjx = (x[:n] for x in mjx_trajectories["twin"])
   sim = RegraspSim(EnvConfig())
   sim.reset(goal_mm=-1000.0, friction=0.3, mass_g=156.0)
   y_c, w_c = [], []
-  for a in ACTIONS:
+  for a in TWIN_ACTIONS:
     sim.step(int(a))
     y_c.append(sim.object_mm)
     w_c.append(sim.wrist_rad)
