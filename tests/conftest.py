@@ -29,10 +29,6 @@ def cuboid_env():
   return RegraspEnv(EnvConfig())
 
 
-@pytest.fixture(scope="session")
-def jit_step(cuboid_env):
-  return jax.jit(cuboid_env.step_task)
-
 
 # One batched MJX program serves the physics, randomization and twin tests: each case starts at
 # a wrist angle (held there by the servo target) and plays an action sequence.

@@ -93,25 +93,34 @@ def test_hold_reports_zero_success_in_every_cell(swept):
   assert (run.summary["end_step"][1] == 150).all()
 
 
-def test_expert_matches_single_environment_rollouts(swept, cuboid_env, jit_step):
-  """Each trial, replayed alone through the MJX env's jitted step, gives the same outcome."""
+def test_expert_matches_single_environment_rollouts(swept, cuboid_env, vstep):
+  """The sweep's trials, replayed through the MJX env's own step, end the same way.
+
+  The reference is the session's jitted step of 4 environments (the fixture grid has exactly 4
+  trials), driven from the host with the numpy expert, each trial read at its first done.
+  """
   env, run, p = cuboid_env, swept.runs[0], 2  # the expert is the third policy
-  reset = jax.jit(env.reset_task)
-  wins = []
-  for k in range(len(run.friction)):
-    task = reset(run.keys[k], run.friction[k], run.mass_g[k], run.goal_mm[k])
-    steps, done = 0, 0.0
-    while not done:
-      t = jax.device_get(task)
-      a = expert.expert_action(env.object_mm(t), t.goal_mm, env.object_vel_mm_s(t))
-      task, _, done, m = jit_step(task, a)
-      steps, done = steps + 1, float(done) > 0
-    wins.append(bool(m["success"] > 0))
-    assert run.summary["grip_step"][p, k] == (steps if wins[-1] else -1), k
-    assert run.summary["paper_error_mm"][p, k] == pytest.approx(float(m["distance_mm"]), abs=1e-3)
-  assert sum(wins) >= 3, "the expert should reach most goals; the comparison needs successes"
+  ids, n = env.ids, len(run.friction)
+  assert n == 4
+  tasks = jax.jit(jax.vmap(env.reset_task))(run.keys, run.friction, run.mass_g, run.goal_mm)
+  ended, steps = np.zeros(n, bool), np.zeros(n, int)
+  wins, err = np.zeros(n, bool), np.zeros(n)
+  while not ended.all():
+    t = jax.device_get(tasks)
+    obj, vel = t.data.qpos[:, ids.object_y_qpos] * 1000.0, t.data.qvel[:, ids.object_y_dof] * 1000.0
+    tasks, _, done, m = vstep(tasks, expert.expert_action(obj, t.goal_mm, vel))
+    first = ~ended & (np.asarray(done) > 0)
+    steps[~ended] += 1
+    wins[first], err[first] = (
+      np.asarray(m["success"])[first] > 0,
+      np.asarray(m["distance_mm"])[first],
+    )
+    ended |= first
+  np.testing.assert_array_equal(run.summary["grip_step"][p], np.where(wins, steps, -1))
+  np.testing.assert_allclose(run.summary["paper_error_mm"][p], err, atol=1e-3)
+  assert wins.sum() >= 3, "the expert should reach most goals; the comparison needs successes"
   rates = [r["success_paper"] for r in _records(swept, "expert")]
-  assert rates == [np.mean(wins[:2]), np.mean(wins[2:])]
+  assert rates == [wins[:2].mean(), wins[2:].mean()]
 
 
 def test_wilson_interval_known_counts():
