@@ -49,6 +49,10 @@ CSV_FIELDS = (
 GUARDED = ("ppo/loss", "ppo/grad_norm", "disc/loss", "disc/grad_norm", "bc/loss", "bc/grad_norm")
 
 
+_COMPILED: dict = {}
+"""Compiled (epoch, evaluate) programs of this process, by configuration and state layout."""
+
+
 class TrainingError(RuntimeError):
   """Training cannot go on (non-finite loss or gradient); the message names step and quantity."""
 
@@ -76,6 +80,17 @@ def compile_fns(trainer: training.Trainer, state):
   from concurrent.futures import ThreadPoolExecutor
 
   t0 = time.perf_counter()
+  # Fields that only steer the host loop do not change the programs: runs that differ only in
+  # them (a resumed run, a longer one) reuse what this process already compiled.
+  host_only = dict(
+    epochs=1, max_episodes=0, target_success=0.0, eval_every=1, checkpoint_every_s=0.0, seed=0
+  )
+  key = (
+    json.dumps(dataclasses.replace(trainer.cfg, **host_only).to_dict(), sort_keys=True),
+    str(jax.tree.map(lambda x: (x.shape, str(x.dtype), str(getattr(x, "sharding", ""))), state)),
+  )
+  if key in _COMPILED:
+    return (*_COMPILED[key], time.perf_counter() - t0)
   spec = jax.tree.map(
     lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)),
     state,
@@ -87,6 +102,7 @@ def compile_fns(trainer: training.Trainer, state):
   ]
   with ThreadPoolExecutor(len(lowered)) as pool:
     epoch, evaluate = pool.map(lambda lo: lo.compile(), lowered)
+  _COMPILED[key] = (epoch, evaluate)
   return epoch, evaluate, time.perf_counter() - t0
 
 

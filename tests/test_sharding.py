@@ -27,19 +27,29 @@ print(json.dumps({"devices": len(jax.devices()), "row": rows[-1]}))
 """
 
 
-def _run(tmp_path, n_devices):
+def _start(tmp_path, n_devices):
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n_devices}"
   out = tmp_path / f"run{n_devices}"
-  r = subprocess.run(
-    [sys.executable, "-c", SCRIPT, str(out)], capture_output=True, text=True, env=env, timeout=900
+  return subprocess.Popen(
+    [sys.executable, "-c", SCRIPT, str(out)],
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+    env=env,
   )
-  assert r.returncode == 0, r.stderr[-2000:]
-  return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _result(proc):
+  out, err = proc.communicate(timeout=900)
+  assert proc.returncode == 0, err[-2000:]
+  return json.loads(out.strip().splitlines()[-1])
 
 
 def test_four_devices_match_one(tmp_path):
-  one, four = _run(tmp_path, 1), _run(tmp_path, 4)
+  # Both runs at once: each is mostly compilation, which a second core speeds up.
+  procs = [_start(tmp_path, 1), _start(tmp_path, 4)]
+  one, four = (_result(p) for p in procs)
   assert one["devices"] == 1 and four["devices"] == 4
   for k in ("env_steps", "episodes", "train/success_rate", "eval/success"):
     assert float(one["row"][k]) == pytest.approx(float(four["row"][k]), abs=1e-6), k
