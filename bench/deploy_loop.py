@@ -6,16 +6,21 @@
 For each grip rule in ``--grip-lead-s`` (0: grip on the estimate, the paper's rule; 0.15: grip
 on the position predicted over the measured latency plus the fingers' closing time), it runs
 ``python -m regrasp_mjx.deploy.simrobot`` and ``python -m regrasp_mjx.deploy.run`` as separate
-processes (pinned to cores 1 and 0 with ``taskset`` when available), ``--trials`` random-goal
-trials at the given camera rate and latency, then ``--grid-trials`` trials per cell of
-``--grid-fps`` x ``--grid-latency-ms``. It prints the success rates (the controller's own,
-from its estimates, and the truth from the simulated robot's trial log), a table of true
-success against camera rate and latency, and the controller's loop time (median and 99th
-percentile of the compute spent per control tick: the tick itself plus decoding and
-estimating the frames that arrived since the previous one) from the headline run's CSV log.
-Results go to ``--out`` as JSON. ``--realtime-factor`` > 1 runs both processes on a clock
-that much faster than the wall (loop times are then still wall seconds, but rendering and
-estimating take a larger share of each simulated second, so latencies grow).
+processes (with ``--pin``, on cores 1 and 0 through ``taskset``), ``--trials`` random-goal
+trials at the given camera rate and latency (0 skips them), then ``--grid-trials`` trials per
+cell of ``--grid-fps`` x ``--grid-latency-ms`` (0 skips the grid). Every cell uses the same
+seeds, so the same goals. It prints the success rates (the controller's own, from its
+estimates, and the truth from the simulated robot's trial log), a table of true success
+against camera rate and latency, and the controller's loop time from its CSV log: per
+control tick, the tick itself plus decoding and estimating the frames that arrived since the
+previous one, as this thread's CPU time (``time.thread_time``: one core, not counting time
+spent descheduled) and as wall time. Results go to ``--out`` as JSON, with the load average.
+
+``--realtime-factor`` runs both processes on a clock that many times faster than the wall.
+Compute (rendering, JPEG, estimation) and any time a process waits for a CPU take fixed wall
+time, so they add ``factor`` times as many simulated milliseconds of latency: on a machine
+shared with other work, 0.5 makes the loop see latencies closer to the configured ones (each
+cell reports the median latency it measured).
 """
 
 from __future__ import annotations
@@ -150,9 +155,11 @@ def stats(summaries: list[dict], truth: list[dict], rows: list[dict]) -> dict:
   err = _f(truth[:n], "final_error_mm")
   over = _f(truth[:n], "overshoot_mm")
   loop = _f(rows, "tick_s") + _f(rows, "frame_s")
+  loop_cpu = _f(rows, "tick_cpu_s") + _f(rows, "frame_cpu_s")
   tick = _f(rows, "tick_s")
   nf = _f(rows, "frames")
   per_frame = _f(rows, "frame_s")[nf > 0] / nf[nf > 0]
+  per_frame_cpu = _f(rows, "frame_cpu_s")[nf > 0] / nf[nf > 0]
   lat = _f(rows, "frame_latency_s")
   tg = [s["time_to_grip_s"] for s in summaries if s["gripped"]]
   return {
@@ -173,10 +180,17 @@ def stats(summaries: list[dict], truth: list[dict], rows: list[dict]) -> dict:
     ),
     "loop_ms_median": float(np.median(loop) * 1e3),
     "loop_ms_p99": float(np.percentile(loop, 99) * 1e3),
+    "loop_cpu_ms_median": float(np.median(loop_cpu) * 1e3),
+    "loop_cpu_ms_p99": float(np.percentile(loop_cpu, 99) * 1e3),
+    "loop_cpu_ms_max": float(loop_cpu.max() * 1e3),
     "tick_ms_median": float(np.median(tick) * 1e3),
     "tick_ms_p99": float(np.percentile(tick, 99) * 1e3),
     "frame_ms_median": float(np.median(per_frame) * 1e3) if per_frame.size else float("nan"),
     "frame_ms_p99": float(np.percentile(per_frame, 99) * 1e3) if per_frame.size else float("nan"),
+    "frame_cpu_ms_median": float(np.median(per_frame_cpu) * 1e3) if nf.any() else float("nan"),
+    "frame_cpu_ms_p99": float(np.percentile(per_frame_cpu, 99) * 1e3) if nf.any() else float("nan"),
+    "tick_cpu_ms_median": float(np.median(_f(rows, "tick_cpu_s")) * 1e3),
+    "tick_cpu_ms_p99": float(np.percentile(_f(rows, "tick_cpu_s"), 99) * 1e3),
     "frame_latency_ms_median": float(np.nanmedian(lat) * 1e3),
     "hold_ticks_frac": float(np.mean([r["mode"] == "hold" for r in rows])),
     "ticks": len(rows),
@@ -203,7 +217,12 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--mass-g", help="LO,HI per-trial mass (default nominal)")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--realtime-factor", type=float, default=1.0)
-  p.add_argument("--no-pin", dest="pin", action="store_false", help="do not pin to cores 0, 1")
+  p.add_argument(
+    "--pin",
+    action="store_true",
+    help="pin the controller to core 0 and the robot to core 1 (on an idle machine only: on a "
+    "loaded one a pinned process shares its core with the load instead of migrating)",
+  )
   p.add_argument("--out", default=str(REPO / "bench" / "results" / "deploy_loop.json"))
   args = p.parse_args(argv)
   args.policy = str(pathlib.Path(args.policy).resolve())
@@ -219,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
   }
   with tempfile.TemporaryDirectory() as tmp:
     tmp = pathlib.Path(tmp)
-    for lead in leads:
+    for lead in leads if args.trials > 0 else []:
       c = run_cell(
         args,
         fps=args.camera_fps,
@@ -234,7 +253,8 @@ def main(argv: list[str] | None = None) -> int:
         f"success {c['true_success']:.2f} (controller's estimate {c['success']:.2f}, "
         f"gripped {c['gripped']:.2f}) over {c['trials']} trials; final error median "
         f"{c['true_final_error_mm_median']:.1f} mm, overshoot mean {c['true_overshoot_mm_mean']:.1f} "
-        f"mm; loop {c['loop_ms_median']:.2f} ms median, {c['loop_ms_p99']:.2f} ms p99 "
+        f"mm; loop CPU {c['loop_cpu_ms_median']:.2f} ms median, {c['loop_cpu_ms_p99']:.2f} ms "
+        f"p99, wall {c['loop_ms_median']:.2f} / {c['loop_ms_p99']:.2f} ms "
         f"(tick {c['tick_ms_median']:.3f}/{c['tick_ms_p99']:.3f}, frame "
         f"{c['frame_ms_median']:.2f}/{c['frame_ms_p99']:.2f}); frame latency "
         f"{c['frame_latency_ms_median']:.1f} ms; {c['wall_s']:.0f} s",
@@ -257,7 +277,8 @@ def main(argv: list[str] | None = None) -> int:
             print(
               f"  lead {lead:g} s {fps:g} fps {lat:g} ms: success {c['true_success']:.2f} "
               f"(gripped {c['gripped']:.2f}, overshoot {c['true_overshoot_mm_mean']:.1f} mm, "
-              f"latency {c['frame_latency_ms_median']:.0f} ms)",
+              f"latency {c['frame_latency_ms_median']:.0f} ms, holds {c['hold_ticks_frac']:.2f}, "
+              f"stopped {c['stopped']})",
               flush=True,
             )
         print(f"\ntrue success, grip lead {lead:g} s ({args.grid_trials} trials per cell)")

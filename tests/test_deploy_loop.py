@@ -23,6 +23,7 @@ import os
 import pathlib
 import select
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -157,7 +158,7 @@ def test_frame_datagrams_round_trip_and_reject_damage():
   assert run.parse_frame(data[:10]) == "short"
   assert run.parse_frame(b"XXXX" + data[4:]) == "bad_magic"
   # A client returns only the newest frame of a burst and never an older one afterwards.
-  with contextlib.closing(__import__("socket").socket(2, 2)) as server:
+  with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as server:
     server.bind(("127.0.0.1", 0))
     src = run.UdpFrameSource(server.getsockname())
     try:
@@ -317,6 +318,21 @@ def test_lost_marker_holds_then_stops(tilt):
   assert_fresh_or_holding(rows, cfg)
 
 
+def test_no_feedback_ever_sends_only_stop(tilt):
+  """A robot that ACKs but never reports its wrist: no angle is ever known, so nothing but STOP
+  may go out; the approach times out before the stop time (the return has no start angle)."""
+  cfg = run.ControllerConfig(approach_timeout_s=0.2, **FAST)
+  with serving() as robot, controller(robot, tilt, cfg) as (ctrl, tap, rows):
+    robot.feedback_enabled = False
+    s = ctrl.run_trial(40.0, seed=1, trial=0)
+  assert s.outcome == "stopped" and "feedback" in s.stop_reason, s.line()
+  cmds = [protocol.decode(d) for d in tap.sent]
+  cmds = [m.body for m in cmds if m.type is protocol.MsgType.COMMAND]
+  assert cmds and all(c.stop and c.wrist_target_rad == 0.0 for c in cmds)
+  assert {r["phase"] for r in rows} >= {"return", "stopped"}
+  assert_only_valid_messages(tap.sent)
+
+
 def test_unreachable_goal_is_refused(tilt):
   with serving() as robot, controller(robot, tilt, run.ControllerConfig()) as (ctrl, _, _):
     s = ctrl.run_trial(150.0, seed=0, trial=0)
@@ -441,8 +457,10 @@ def test_keyboard_cli_reads_a_pipe():
 # Teleoperated demonstrations.
 
 
-def test_teleoperated_demonstrations_validate_and_replay(tmp_path):
-  """An operator (the scripted expert, watching the twin) streams GLOVE packets over UDP."""
+@pytest.fixture(scope="module")
+def teleop_recording(tmp_path_factory):
+  """An operator (the scripted expert, watching the twin) streams GLOVE packets over UDP to a
+  recorder; returns the saved file and what the recording saw."""
   cfg = EnvConfig()
   out = {}
   with teleop.Recorder(cfg, seed=5) as rec:
@@ -463,14 +481,25 @@ def test_teleoperated_demonstrations_validate_and_replay(tmp_path):
     th.join(timeout=5)
     elapsed = time.monotonic() - t0
   assert not th.is_alive()
+  path = teleop.save_demos(tmp_path_factory.mktemp("teleop") / "teleop.npz", out["eps"], cfg)
+  return {
+    "path": path,
+    "cfg": cfg,
+    "ticks": rec.counts["ticks"],
+    "elapsed": elapsed,
+    "fed_back": fed_back,
+  }
+
+
+def test_teleoperated_demonstrations_validate_and_replay(teleop_recording):
+  r = teleop_recording
+  cfg = r["cfg"]
   # Real time: glove packets (every 5 ms) must not speed up the 20 ms ticks.
-  assert rec.counts["ticks"] <= elapsed / cfg.ctrl_dt + 5, (rec.counts, elapsed)
-  eps = out["eps"]
-  path = teleop.save_demos(tmp_path / "teleop.npz", eps, cfg)
-  d = demos.load(path)  # validates again on the way in
+  assert r["ticks"] <= r["elapsed"] / cfg.ctrl_dt + 5, r
+  d = demos.load(r["path"])  # validates again on the way in
   assert d.n_episodes == 2 and d.success.all()
   assert set(np.unique(d.actions)) <= {0, 1, 2} and (d.actions != 0).any()
-  assert fed_back > 0  # the recorder answers the glove with FEEDBACK
+  assert r["fed_back"] > 0  # the recorder answers the glove with FEEDBACK
   # Every recorded action is exactly what moved the wrist: replaying reproduces the episode.
   replay = RegraspSim(cfg, seed=0)
   start = 0
@@ -480,6 +509,34 @@ def test_teleoperated_demonstrations_validate_and_replay(tmp_path):
       np.testing.assert_allclose(obs, d.obs[start + t], atol=1e-4)
       obs = replay.step(int(d.actions[start + t])).obs
     start += int(n)
+
+
+def test_teleoperated_demonstrations_train_bc(teleop_recording, tmp_path):
+  """One BC epoch on the recording (about 20 s, mostly compiling), then the deploy runtime
+  loads the exported policy: glove -> demonstrations -> policy -> robot CPU."""
+  from regrasp_mjx import run as train_run
+  from regrasp_mjx.config import PPOConfig, TrainConfig
+
+  cfg = TrainConfig.cpu(
+    algo="bc",
+    env=EnvConfig(episode_steps=100),
+    num_envs=32,
+    unroll_length=8,
+    updates_per_epoch=16,
+    checkpoint_every_s=0.0,
+    epochs=1,
+    eval_envs=20,
+    ppo=PPOConfig(num_minibatches=2, update_epochs=2),
+    demos=str(teleop_recording["path"]),
+  )
+  train_run.train(cfg, tmp_path, progress=False, log=lambda *_: None)
+  with open(tmp_path / "metrics.csv") as f:
+    rows = list(csv.DictReader(f))
+  loss = float(rows[-1]["bc/loss"])
+  assert math.isfinite(loss) and loss < math.log(3), loss  # below a uniform policy's
+  pol = load_policy(tmp_path / "policy.npz")
+  assert pol.metadata["obs_names"] == list(EnvConfig().obs_names)
+  assert pol.act(demos.load(teleop_recording["path"]).obs[0]) in (0, 1, 2)
 
 
 def test_deploy_loop_modules_need_no_jax():

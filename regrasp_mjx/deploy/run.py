@@ -573,6 +573,8 @@ LOG_COLUMNS = (
   "sent",
   "tick_s",
   "frame_s",
+  "tick_cpu_s",
+  "frame_cpu_s",
   "estimate_s",
   "policy_s",
   "feedback_accepted",
@@ -580,7 +582,8 @@ LOG_COLUMNS = (
 )
 """Per tick: times in clock seconds since the trial began (``t_s``) and ages against the
 tick's time; ``tick_s`` is the tick's own compute time and ``frame_s`` the decoding and
-estimating of the frames that arrived since the previous tick (both wall seconds)."""
+estimating of the frames that arrived since the previous tick (wall seconds); ``*_cpu_s`` are
+the same in this thread's CPU time, which excludes time the process spent descheduled."""
 
 
 def command_ok(cmd: protocol.Command) -> bool:
@@ -657,14 +660,24 @@ class Controller:
     self.wrist_step = float(policy.metadata["wrist_step_rad"])
     self.safety = self._new_safety()
     self.counts: dict[str, int] = dict.fromkeys(
-      ("commands_sent", "commands_refused", "overruns", "frames", "detected", "bad_frames"), 0
+      (
+        "commands_sent",
+        "commands_refused",
+        "overruns",
+        "frames",
+        "detected",
+        "bad_frames",
+        "policy_errors",
+      ),
+      0,
     )
     self._fb: _Feedback | None = None
     self._marker: _Marker | None = None
     self._min_seq: int | None = None
     self._min_capture = -math.inf
     self._acks: list[tuple[protocol.Message, protocol.Ack]] = []
-    self._frame_stats = [0, 0, 0.0, 0.0, math.nan]  # frames, detected, frame_s, estimate_s, latency
+    # frames, detected, frame_s, estimate_s, latency, frame_cpu_s
+    self._frame_stats = [0, 0, 0.0, 0.0, math.nan, 0.0]
     self._fd = camera.fileno() if hasattr(camera, "fileno") else None
 
   def _new_safety(self) -> pd.SafetyFilter:
@@ -704,6 +717,13 @@ class Controller:
           )
 
   def _process_frames(self) -> None:
+    c0 = time.thread_time()
+    try:
+      self._process_frame()
+    finally:
+      self._frame_stats[5] += time.thread_time() - c0
+
+  def _process_frame(self) -> None:
     t0 = time.perf_counter()
     frame = self.camera.poll()
     if frame is None:
@@ -790,7 +810,7 @@ class Controller:
     self.estimator.reset()
     self.safety = self._new_safety()
     self.safety.reset(t_start)
-    self._frame_stats = [0, 0, 0.0, 0.0, math.nan]
+    self._frame_stats = [0, 0, 0.0, 0.0, math.nan, 0.0]
 
     phase, target, grip = Phase.APPROACH, math.nan, 0.0
     start_rad: float | None = None
@@ -802,10 +822,10 @@ class Controller:
     returned = False
     t_next = clock()
     while True:
-      now = clock()
-      w0 = time.perf_counter()
-      if self._fd is None:
+      if self._fd is None:  # frames polled at the tick, counted in frame_s, not tick_s
         self._process_frames()
+      now = clock()
+      w0, c0 = time.perf_counter(), time.thread_time()
       self._drain_link()
       fb, mk = self._fb, self._marker
       angle = fb.angle_rad if fb is not None else math.nan
@@ -838,19 +858,24 @@ class Controller:
             target = float(np.clip(angle, -self.pd.limit_rad, self.pd.limit_rad))
           else:
             p0 = time.perf_counter()
-            action = int(
-              self.policy.act(self.obs(angle, mk.pos_mm, goal_mm, mk.vel_mm_s, fb.vel_rad_s))
-            )
+            try:
+              obs = self.obs(angle, mk.pos_mm, goal_mm, mk.vel_mm_s, fb.vel_rad_s)
+              action = int(self.policy.act(obs))
+            except ValueError:  # a non-finite observation: hold the target this tick
+              self.counts["policy_errors"] += 1
             t_pol = time.perf_counter() - p0
-            sign = (0.0, 1.0, -1.0)[action]
-            target = float(np.clip(target + sign * self.wrist_step, -0.88, 0.88))
+            if action in (0, 1, 2):
+              sign = (0.0, 1.0, -1.0)[action]
+              target = float(np.clip(target + sign * self.wrist_step, -0.88, 0.88))
         if phase == Phase.APPROACH and now - t_start > cfg.approach_timeout_s:
           phase, t_phase = Phase.RETURN, now
           target = start_rad if start_rad is not None else target
       elif phase == Phase.GRIP and now - t_phase >= cfg.grip_s:
         phase, t_phase, target = Phase.RETURN, now, start_rad
       elif phase == Phase.RETURN:
-        returned = fresh_fb and abs(angle - start_rad) <= cfg.return_tol_rad
+        returned = (
+          fresh_fb and start_rad is not None and abs(angle - start_rad) <= cfg.return_tol_rad
+        )
         if returned or now - t_phase > cfg.return_timeout_s:
           phase = Phase.DONE
 
@@ -901,13 +926,15 @@ class Controller:
             "sent": int(sent),
             "tick_s": time.perf_counter() - w0,
             "frame_s": st[2],
+            "tick_cpu_s": time.thread_time() - c0,
+            "frame_cpu_s": st[5],
             "estimate_s": st[3],
             "policy_s": t_pol,
             "feedback_accepted": self.link.receiver.counts["accepted"],
             "feedback_dropped": self.link.receiver.dropped,
           }
         )
-      self._frame_stats = [0, 0, 0.0, 0.0, math.nan]
+      self._frame_stats = [0, 0, 0.0, 0.0, math.nan, 0.0]
       if phase == Phase.DONE or (phase == Phase.STOPPED and now - t_phase >= cfg.stop_linger_s):
         break
       t_next += cfg.ctrl_dt_s
@@ -1073,6 +1100,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     if len(goals) < args.trials:
       raise ValueError(f"--goals lists {len(goals)} goals for {args.trials} trials")
+    bad = [g for g in goals if not (math.isfinite(g) and abs(g) <= protocol.RAIL_LIMIT_MM)]
+    if bad:
+      raise ValueError(f"--goals must be finite and within ±{protocol.RAIL_LIMIT_MM} mm: {bad}")
+    if args.trials < 1:
+      raise ValueError(f"--trials must be >= 1, got {args.trials}")
     estimator = setup.estimator(calib)
     imp = _impairments(args)
   except (ValueError, OSError) as e:
