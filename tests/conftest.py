@@ -29,7 +29,6 @@ def cuboid_env():
   return RegraspEnv(EnvConfig())
 
 
-
 # One batched MJX program serves the physics, randomization and twin tests: each case starts at
 # a wrist angle (held there by the servo target) and plays an action sequence.
 TRAJ_STEPS = 150
