@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import mujoco
 from brax.envs.base import Env, State
 from flax import struct
 from mujoco import mjx
 
-from regrasp_mjx import assets, mdp
+from regrasp_mjx import mdp
 from regrasp_mjx.config import EnvConfig
 
 
@@ -69,10 +68,7 @@ class RegraspEnv(Env):
 
   def __init__(self, cfg: EnvConfig | None = None):
     self.cfg = cfg = cfg or EnvConfig()
-    m = assets.load_model(cfg.object)
-    m.opt.timestep = cfg.sim_dt
-    m.opt.iterations = cfg.solver_iterations
-    m.opt.ls_iterations = cfg.ls_iterations
+    m = mdp.configured_model(cfg, cfg.ls_iterations)
     self.mj_model = m
     self.ids = mdp.model_ids(m)
     self._base = mdp.base_params(m)
@@ -247,12 +243,3 @@ class RegraspEnv(Env):
 
   def wrist_rad(self, task: TaskState) -> jax.Array:
     return task.data.qpos[self.ids.wrist_qpos]
-
-
-def mj_model_for(cfg: EnvConfig) -> mujoco.MjModel:
-  """The MuJoCo model with cfg's solver settings (shared by the MJX env and the C twin)."""
-  m = assets.load_model(cfg.object)
-  m.opt.timestep = cfg.sim_dt
-  m.opt.iterations = cfg.solver_iterations
-  m.opt.ls_iterations = cfg.ls_iterations
-  return m

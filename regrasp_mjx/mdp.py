@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from regrasp_mjx import assets
 from regrasp_mjx.config import EnvConfig
 
 # Action 0 holds, 1 adds +wrist_step, 2 adds -wrist_step to the wrist target (the paper's A).
@@ -24,6 +25,15 @@ ACTION_SIGNS = np.array([0.0, 1.0, -1.0], dtype=np.float32)
 # closed lies below the palm so that the 8 N force limit, not a position, sets the clamp.
 FINGER_OPEN = 0.0
 FINGER_CLOSED = -0.05
+
+
+def configured_model(cfg: EnvConfig, ls_iterations: int):
+  """The object's MuJoCo model with cfg's timestep and solver iterations (MJX and C twin)."""
+  m = assets.load_model(cfg.object)
+  m.opt.timestep = cfg.sim_dt
+  m.opt.iterations = cfg.solver_iterations
+  m.opt.ls_iterations = ls_iterations
+  return m
 
 
 class ModelIds(NamedTuple):

@@ -14,7 +14,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
-from regrasp_mjx import assets, mdp
+from regrasp_mjx import mdp
 from regrasp_mjx.config import EnvConfig
 
 
@@ -37,10 +37,7 @@ class RegraspSim:
 
   def __init__(self, cfg: EnvConfig | None = None, seed: int = 0):
     self.cfg = cfg = cfg or EnvConfig()
-    m = assets.load_model(cfg.object)
-    m.opt.timestep = cfg.sim_dt
-    m.opt.iterations = cfg.solver_iterations
-    m.opt.ls_iterations = cfg.c_ls_iterations
+    m = mdp.configured_model(cfg, cfg.c_ls_iterations)
     self.m = m
     self.d = mujoco.MjData(m)
     self.ids = mdp.model_ids(m)
