@@ -321,7 +321,7 @@ def test_lost_marker_holds_then_stops(tilt):
 def test_no_feedback_ever_sends_only_stop(tilt):
   """A robot that ACKs but never reports its wrist: no angle is ever known, so nothing but STOP
   may go out; the approach times out before the stop time (the return has no start angle)."""
-  cfg = run.ControllerConfig(approach_timeout_s=0.2, **FAST)
+  cfg = run.ControllerConfig(approach_timeout_s=0.2, **{**FAST, "return_timeout_s": 1.0})
   with serving() as robot, controller(robot, tilt, cfg) as (ctrl, tap, rows):
     robot.feedback_enabled = False
     s = ctrl.run_trial(40.0, seed=1, trial=0)

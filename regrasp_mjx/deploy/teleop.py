@@ -45,11 +45,14 @@ import select
 import sys
 import threading
 from collections.abc import Callable, Sequence
-from typing import IO
+from typing import IO, TYPE_CHECKING
 
 import numpy as np
 
 from regrasp_mjx.deploy import link, protocol, run
+
+if TYPE_CHECKING:  # the config pulls in the MuJoCo asset loader: only the recorder needs it
+  from regrasp_mjx.config import EnvConfig
 
 Source = Callable[[float], "tuple[float, float] | None"]
 """Glove source: seconds since the stream began -> (wrist target rad, grip 0..1), or None to end."""
@@ -222,7 +225,7 @@ class Recorder:
 
   def __init__(
     self,
-    cfg=None,
+    cfg: EnvConfig | None = None,
     *,
     bind: link.Address = (link.LOOPBACK, 0),
     seed: int = 0,
@@ -340,7 +343,7 @@ class Recorder:
     self.close()
 
 
-def save_demos(path: str | os.PathLike, episodes: list[dict], cfg) -> pathlib.Path:
+def save_demos(path: str | os.PathLike, episodes: list[dict], cfg: EnvConfig) -> pathlib.Path:
   """Builds, validates (``demos.validate``) and writes the recorded episodes."""
   from regrasp_mjx import demos
 
