@@ -130,6 +130,8 @@ def build(args: argparse.Namespace) -> tuple[Any, Any]:
     raise ValueError(f"--trials must be >= 1, got {args.trials}")
   if args.video < 0:
     raise ValueError(f"--video must be >= 0, got {args.video}")
+  if args.out.exists() and not args.out.is_dir():
+    raise ValueError(f"--out {args.out} is a file, not a folder")
   trials = args.trials
   if trials is None:
     trials = len(args.goals) if args.goals else ev.DEFAULT_TRIALS

@@ -17,14 +17,14 @@ import pathlib
 import sys
 import time
 
-from regrasp_mjx import cli
+from regrasp_mjx import cli, cmdline
 from regrasp_mjx.config import ALGOS, PRESETS, TrainConfig
 
 DEFAULT_CACHE = pathlib.Path.home() / ".cache" / "regrasp_mjx" / "jax"
 
 
 def parse(argv=None):
-  p = argparse.ArgumentParser(
+  p = cmdline.Parser(
     description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
   )
   p.add_argument("--algo", choices=ALGOS, default=None, help="algorithm (default gail)")
@@ -78,6 +78,14 @@ def build_config(args) -> TrainConfig:
   return cli.apply(dataclasses.replace(cfg, env=env), ov)
 
 
+def _nonfinite_count(metrics_csv: pathlib.Path) -> float:
+  """Sum of train/nonfinite over the epochs and seeds of a run's metrics.csv."""
+  import csv
+
+  with open(metrics_csv, newline="") as f:
+    return sum(float(r["train/nonfinite"] or 0) for r in csv.DictReader(f))
+
+
 def main(argv=None) -> int:
   args = parse(argv)
   try:
@@ -85,7 +93,10 @@ def main(argv=None) -> int:
       cfg_path = args.resume / "config.json"
       if not cfg_path.is_file():
         raise ValueError(f"--resume {args.resume}: no config.json there; not a run folder")
-      cfg = TrainConfig.from_dict(json.loads(cfg_path.read_text()))
+      try:
+        cfg = TrainConfig.from_dict(json.loads(cfg_path.read_text()))
+      except (ValueError, TypeError, AttributeError) as e:  # JSON, UTF-8 and field errors
+        raise ValueError(f"{cfg_path}: not a valid run config ({e})") from e
       if args.__dict__.get("top.epochs") is not None:
         import dataclasses
 
@@ -95,10 +106,16 @@ def main(argv=None) -> int:
       cfg = build_config(args)
       stamp = time.strftime("%Y%m%d-%H%M%S")
       out = args.out or pathlib.Path("runs") / f"{cfg.algo}_{cfg.env.object}_{stamp}"
+      if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a folder")
       if out.exists() and any(out.iterdir()):
         raise ValueError(f"--out {out} exists and is not empty; use --resume {out} to continue it")
+    if cfg.demos and os.path.isdir(cfg.demos):
+      raise ValueError(f"--demos {cfg.demos}: is a directory, expected a demonstrations .npz")
     if cfg.demos and not os.path.isfile(cfg.demos):
       raise ValueError(f"--demos {cfg.demos}: no such file")
+    if args.cache.exists() and not args.cache.is_dir():
+      raise ValueError(f"--cache {args.cache} is a file, not a folder")
   except (ValueError, TypeError, json.JSONDecodeError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
@@ -112,7 +129,7 @@ def main(argv=None) -> int:
 
   try:
     res = run.train(cfg, out, resume=args.resume is not None, progress=not args.no_progress)
-  except (ValueError, run.TrainingError) as e:
+  except (ValueError, OSError, run.TrainingError) as e:  # OSError: a full disk, say
     print(f"error: {e}", file=sys.stderr)
     return 2
   succ = ", ".join(f"{s:.2f}" for s in res.eval_success)
@@ -121,6 +138,9 @@ def main(argv=None) -> int:
     f"after {res.epochs} epochs, {res.env_steps:,.0f} env steps"
   )
   print(f"compile {res.compile_s:.1f} s, training {res.train_s:.1f} s, total {res.wall_s:.1f} s")
+  nonfinite = _nonfinite_count(res.run_dir / "metrics.csv")
+  if nonfinite:
+    print(f"non-finite physics states: {nonfinite:,.0f} (each ended its episode and was reset)")
   print(f"run folder: {res.run_dir}  (policy: {res.run_dir / 'policy.npz'})")
   return 0
 

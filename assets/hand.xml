@@ -44,8 +44,17 @@
       <!-- Wrist: the paper's W_p, limited to +-0.88 rad in simulation. -->
       <joint name="wrist" type="hinge" axis="1 0 0" range="-0.88 0.88" damping="0.05"
              armature="0.01"/>
-      <!-- The palm's contact surface: contype 1 touches the object (conaffinity 2) only. -->
+      <!-- The palm's contact surface: two sphere pads on the rail's centre line, 90 mm apart, their
+           tops flush with the palm plane. Contact forces and Coulomb friction are the same as on
+           a flat palm (the object cannot pitch: it rides the rail), and a sphere-box contact is
+           a fraction of MJX's box-box cost (env steps/s in BENCHMARKS.md). contype 1 touches
+           the object (conaffinity 2) only. The palm box itself collides only with
+           EnvConfig(palm="box") (regrasp_mjx.assets.load_model switches the pads off then). -->
       <geom name="palm" type="box" size="0.045 0.06 0.005" pos="0 0 -0.005" rgba=".75 .7 .6 1"
+            contype="0" conaffinity="0" friction="0 0.005 0.0001"/>
+      <geom name="palm_pad_a" type="sphere" size="0.004" pos="0 0.045 -0.004" rgba=".75 .7 .6 1"
+            contype="1" conaffinity="2" friction="0 0.005 0.0001"/>
+      <geom name="palm_pad_b" type="sphere" size="0.004" pos="0 -0.045 -0.004" rgba=".75 .7 .6 1"
             contype="1" conaffinity="2" friction="0 0.005 0.0001"/>
       <!-- The guide rail's walls are drawn, not simulated: the slide joints of the object are
            the rail, so wall contacts would only add friction the paper's model does not have. -->

@@ -3,8 +3,9 @@
   python bench/deploy_loop.py --policy policies/gail_cuboid.npz --object cuboid --trials 50 \\
     --camera-fps 30 --camera-latency-ms 30
 
-For each grip rule in ``--grip-lead-s`` (0: grip on the estimate, the paper's rule; 0.15: grip
-on the position predicted over the measured latency plus the fingers' closing time), it runs
+For each grip rule in ``--grip-lead-s`` (0: grip on the estimate, the paper's rule; 0.3: grip
+once the position predicted over the measured latency plus 0.3 s, the fingers' closing and the
+slide while they clamp, has reached the goal's window), it runs
 ``python -m regrasp_mjx.deploy.simrobot`` and ``python -m regrasp_mjx.deploy.run`` as separate
 processes (with ``--pin``, on cores 1 and 0 through ``taskset``), ``--trials`` random-goal
 trials at the given camera rate and latency (0 skips them), then ``--grid-trials`` trials per
@@ -59,6 +60,9 @@ def run_cell(
   work.mkdir(parents=True, exist_ok=True)
   pin = args.pin
   k = args.realtime_factor
+  # The marker is up to a frame period plus the latency (plus processing) old just before each
+  # new frame; a hold time below that holds the wrist on every frame.
+  hold_s = args.hold_s or max(0.1, 1.0 / fps + latency_ms / 1000.0 + 0.03)
   robot_cmd = [
     sys.executable,
     "-m",
@@ -105,6 +109,8 @@ def run_cell(
       f"--log={work / 'log.csv'}",
       f"--summary={work / 'summary.jsonl'}",
       f"--kp={args.kp}",
+      f"--ki={args.ki}",
+      f"--hold-s={hold_s}",
       f"--grip-lead-s={lead}",
       f"--realtime-factor={k}",
       "--reset-after-stop",
@@ -136,6 +142,7 @@ def run_cell(
     "fps": fps,
     "latency_ms": latency_ms,
     "grip_lead_s": lead,
+    "hold_s": hold_s,
     "trials": trials,
     "wall_s": wall,
   }
@@ -211,8 +218,15 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--grid-fps", default="15,30,60")
   p.add_argument("--grid-latency-ms", default="0,30,60")
   p.add_argument("--grid-trials", type=int, default=10, help="per cell; 0 skips the grid")
-  p.add_argument("--grip-lead-s", default="0,0.15", help="grip rules to compare")
+  p.add_argument("--grip-lead-s", default="0,0.3", help="grip rules to compare")
   p.add_argument("--kp", type=float, default=0.1)
+  p.add_argument("--ki", type=float, default=2.0, help="integral gain (grip and return), 1/s")
+  p.add_argument(
+    "--hold-s",
+    type=float,
+    default=0.0,
+    help="controller hold time (0: max(0.1, frame period + latency + 30 ms) per cell)",
+  )
   p.add_argument("--friction", help="LO,HI per-trial friction (default nominal)")
   p.add_argument("--mass-g", help="LO,HI per-trial mass (default nominal)")
   p.add_argument("--seed", type=int, default=0)
@@ -223,6 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     help="pin the controller to core 0 and the robot to core 1 (on an idle machine only: on a "
     "loaded one a pinned process shares its core with the load instead of migrating)",
   )
+  p.add_argument("--keep", help="write each cell's logs (truth, tick CSV, summaries) here")
   p.add_argument("--out", default=str(REPO / "bench" / "results" / "deploy_loop.json"))
   args = p.parse_args(argv)
   args.policy = str(pathlib.Path(args.policy).resolve())
@@ -237,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     "grid": [],
   }
   with tempfile.TemporaryDirectory() as tmp:
-    tmp = pathlib.Path(tmp)
+    tmp = pathlib.Path(args.keep) if args.keep else pathlib.Path(tmp)
     for lead in leads if args.trials > 0 else []:
       c = run_cell(
         args,

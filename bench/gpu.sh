@@ -13,16 +13,26 @@ shift || true
 for job in "$@"; do
   echo "=== $job" | tee -a "$out/log.txt"
   case $job in
-    sim) python3 bench/sim.py --batch 4096 65536 262144 1048576 --steps 50 --out "$out/sim_gpu.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
+    sim) python3 bench/sim.py --batch ${BATCHES:-4096 65536 262144 1048576 2097152} --steps 50 --out "$out/sim_gpu.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
+    sim_physics) python3 bench/sim.py --batch 262144 --steps 50 --physics ${PHYSICS:-box:0.002 pads:0.002 box:0.004} --out "$out/sim_physics_gpu.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
     sim_objects) python3 bench/sim.py --batch 65536 --steps 50 --objects cylinder hammer cuboid_real cylinder_real --out "$out/sim_objects_gpu.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
     gail|ppo|bc)
       timeout 200 python3 train.py --preset gpu --algo "$job" --target-success 0.95 --no-progress \
-        --out "/tmp/run_$job" --cache /tmp/jaxcache 2>&1 | grep -v warp | tee -a "$out/log.txt"
-      cp "/tmp/run_$job/metrics.csv" "$out/metrics_$job.csv" ;;
-    gail_cold)
-      python3 train.py --preset gpu --algo gail --target-success 0.95 --no-progress \
-        --out "/tmp/run_gail_cold" --cache /tmp/jaxcache_cold_$RANDOM 2>&1 | grep -v warp | tee -a "$out/log.txt"
-      cp "/tmp/run_gail_cold/metrics.csv" "$out/metrics_gail_cold.csv" ;;
+        --epochs "${EPOCHS:-60}" --out "/tmp/run_$job" --cache /tmp/jaxcache 2>&1 | grep -v warp | tee -a "$out/log.txt"
+      cp "/tmp/run_$job/metrics.csv" "$out/metrics_$job.csv"; cp "/tmp/run_$job/policy.npz" "$out/policy_$job.npz" ;;
+    gail_cold|gail_cold_cylinder|gail_cold_noautotune)
+      obj=cuboid; [ "$job" = gail_cold_cylinder ] && obj=cylinder
+      flags=${XLA_FLAGS:-}; [ "$job" = gail_cold_noautotune ] && flags="$flags --xla_gpu_autotune_level=0"
+      XLA_FLAGS="$flags" python3 train.py --preset gpu --algo gail --target-success 0.95 --no-progress \
+        --object $obj --out "/tmp/run_$job" --cache /tmp/jaxcache_cold_$RANDOM 2>&1 | grep -v warp | tee -a "$out/log.txt"
+      cp "/tmp/run_$job/metrics.csv" "$out/metrics_$job.csv"; cp "/tmp/run_$job/policy.npz" "$out/policy_$job.npz" ;;
+    evaltable)
+      # The default grid (Table 4 + hammer + Table 1 objects, 50 trials) for the GAIL, PPO and BC
+      # runs of the jobs above and the expert: a cold invocation, then one served by the cache.
+      for i in 1 2; do
+        python3 eval.py /tmp/run_${GAIL_RUN:-gail}/policy.npz /tmp/run_ppo/policy.npz /tmp/run_bc/policy.npz \
+          --out "$out/eval$i" --cache /tmp/jaxcache_eval 2>&1 | grep -v warp | tee -a "$out/log.txt"
+      done ;;
     brax_ppo) timeout 200 python3 bench/brax_ppo.py --randomize --timesteps 30000000 --out "$out/brax_ppo.json" 2>&1 | grep -v warp | tail -25 | tee -a "$out/log.txt" ;;
     gail_fast)
       timeout 200 python3 train.py --preset gpu --algo gail --target-success 0.95 --no-progress \

@@ -20,12 +20,20 @@ import jax
 import jax.numpy as jnp
 
 
-def bench_one(object_name: str, batch: int, steps: int, seed: int = 0) -> dict:
+def bench_one(
+  object_name: str, batch: int, steps: int, seed: int = 0, palm: str = "pads", sim_dt: float = 0.004
+) -> dict:
   from regrasp_mjx.config import EnvConfig
   from regrasp_mjx.env import RegraspEnv
 
   env = RegraspEnv(
-    EnvConfig(object=object_name, friction_range=(0.1, 0.5), mass_range_g=(100, 200))
+    EnvConfig(
+      object=object_name,
+      friction_range=(0.1, 0.5),
+      mass_range_g=(100, 200),
+      palm=palm,
+      sim_dt=sim_dt,
+    )
   )
 
   @jax.jit
@@ -50,6 +58,8 @@ def bench_one(object_name: str, batch: int, steps: int, seed: int = 0) -> dict:
   env_steps = batch * steps
   return {
     "object": object_name,
+    "palm": palm,
+    "sim_dt": sim_dt,
     "batch": batch,
     "steps": steps,
     "compile_s": round(first - run_s, 2),
@@ -64,17 +74,28 @@ def main():
   p.add_argument("--batch", type=int, nargs="+", default=[64, 256, 1024])
   p.add_argument("--steps", type=int, default=100, help="control steps per measured call")
   p.add_argument("--objects", nargs="+", default=["cuboid"])
+  p.add_argument(
+    "--physics",
+    nargs="+",
+    default=["pads:0.004"],
+    help="PALM:SIM_DT variants (the default pads:0.004; the old model is box:0.002)",
+  )
   p.add_argument("--out", type=pathlib.Path, default=None, help="JSON output path")
   args = p.parse_args()
   device = jax.devices()[0]
   rows = []
-  for obj in args.objects:
-    for b in args.batch:
-      try:
-        rows.append(bench_one(obj, b, args.steps))
-      except Exception as e:  # out of memory at the largest batches: report and go on
-        rows.append({"object": obj, "batch": b, "error": f"{type(e).__name__}: {str(e)[:120]}"})
-      print(json.dumps(rows[-1]), flush=True)
+  for phys in args.physics:
+    palm, sim_dt = phys.split(":")
+    for obj in args.objects:
+      for b in args.batch:
+        try:
+          rows.append(bench_one(obj, b, args.steps, palm=palm, sim_dt=float(sim_dt)))
+        except Exception as e:  # out of memory at the largest batches: report and go on
+          err = f"{type(e).__name__}: {str(e)[:120]}"
+          rows.append(
+            {"object": obj, "palm": palm, "sim_dt": float(sim_dt), "batch": b, "error": err}
+          )
+        print(json.dumps(rows[-1]), flush=True)
   meta = {
     "device": str(device.device_kind),
     "platform": device.platform,
@@ -83,13 +104,16 @@ def main():
     "date": time.strftime("%Y-%m-%d"),
   }
   print(f"\ndevice: {meta['device']} ({meta['platform']}), jax {meta['jax']}")
-  print(f"{'object':<14}{'batch':>10}{'env steps/s':>14}{'physics/s':>14}{'compile s':>11}")
+  print(
+    f"{'object':<14}{'physics':<12}{'batch':>10}{'env steps/s':>14}{'physics/s':>14}{'compile s':>11}"
+  )
   for r in rows:
+    phys = f"{r['palm']}:{r['sim_dt']}"
     if "error" in r:
-      print(f"{r['object']:<14}{r['batch']:>10}  {r['error']}")
+      print(f"{r['object']:<14}{phys:<12}{r['batch']:>10}  {r['error']}")
     else:
       print(
-        f"{r['object']:<14}{r['batch']:>10}{r['env_steps_per_s']:>14,}"
+        f"{r['object']:<14}{phys:<12}{r['batch']:>10}{r['env_steps_per_s']:>14,}"
         f"{r['physics_steps_per_s']:>14,}{r['compile_s']:>11}"
       )
   if args.out:

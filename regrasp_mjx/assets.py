@@ -113,9 +113,29 @@ def model_xml(name: str) -> str:
   return hand.replace(_OBJECT_MARKER, body)
 
 
-def load_model(name: str = "cuboid") -> mujoco.MjModel:
-  """Compiles the hand with object ``name`` and checks that MJX supports every contact pair."""
-  m = mujoco.MjModel.from_xml_string(model_xml(name))
+PALMS = ("pads", "box")
+"""Palm contact surfaces: two sphere pads (the default) or the flat palm box (box-box on MJX)."""
+_PADS = ("palm_pad_a", "palm_pad_b")
+
+
+def load_model(name: str = "cuboid", palm: str = "pads") -> mujoco.MjModel:
+  """Compiles the hand with object ``name`` and checks that MJX supports every contact pair.
+
+  ``palm="box"`` makes the palm box the contact surface instead of the two pads (same friction,
+  same support for a rail-bound object; MJX's box-box collision costs about twice as much).
+  """
+  if palm not in PALMS:
+    raise AssetError(f"unknown palm {palm!r}; expected one of {', '.join(PALMS)}")
+  if palm == "pads":
+    m = mujoco.MjModel.from_xml_string(model_xml(name))
+  else:
+    # Switched in the spec, before compiling: the compiled model's bounding-volume tree only
+    # holds the geoms that collided at compile time.
+    spec = mujoco.MjSpec.from_string(model_xml(name))
+    spec.geom("palm").contype, spec.geom("palm").conaffinity = 1, 2
+    for pad in _PADS:
+      spec.geom(pad).contype = spec.geom(pad).conaffinity = 0
+    m = spec.compile()
   check_mjx_collisions(m)
   return m
 

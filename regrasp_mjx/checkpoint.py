@@ -43,7 +43,7 @@ def save(
     {**record, "epoch": epoch, "format_version": FORMAT_VERSION}
   )
   path = io.atomic_save_npz(directory / f"ckpt_{epoch:06d}.npz", arrays)
-  for old in list_checkpoints(directory)[:-keep]:
+  for old in list_checkpoints(directory)[:-keep] + stale_temporaries(directory):
     old.unlink(missing_ok=True)
   return path
 
@@ -54,6 +54,16 @@ def list_checkpoints(directory: str | pathlib.Path) -> list[pathlib.Path]:
   if not directory.is_dir():
     return []
   return sorted(p for p in directory.iterdir() if _NAME.match(p.name))
+
+
+def stale_temporaries(directory: str | pathlib.Path) -> list[pathlib.Path]:
+  """Temporary checkpoint files left by a write that was killed before its rename."""
+  directory = pathlib.Path(directory)
+  if not directory.is_dir():
+    return []
+  return sorted(
+    p for p in directory.iterdir() if p.name.startswith(".ckpt_") and io.is_temporary(p)
+  )
 
 
 def load(path: str | pathlib.Path, template) -> tuple[Any, dict[str, Any]]:
@@ -69,10 +79,14 @@ def load(path: str | pathlib.Path, template) -> tuple[Any, dict[str, Any]]:
     record = io.array_to_json(arrays.pop("__record__"), f"checkpoint {path}: record")
   except io.FileFormatError as e:
     raise CheckpointError(str(e)) from e
+  if not isinstance(record, dict):
+    raise CheckpointError(f"checkpoint {path}: record is {type(record).__name__}, not an object")
   if record.get("format_version") != FORMAT_VERSION:
     raise CheckpointError(
       f"checkpoint {path}: format_version {record.get('format_version')!r}, expected {FORMAT_VERSION}"
     )
+  if type(record.get("epoch")) is not int or record["epoch"] < 0:
+    raise CheckpointError(f"checkpoint {path}: epoch {record.get('epoch')!r} is not an integer")
   leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
   out = []
   for p, t in leaves:
@@ -91,8 +105,14 @@ def load(path: str | pathlib.Path, template) -> tuple[Any, dict[str, Any]]:
 
 
 def load_latest(directory: str | pathlib.Path, template, warn=None):
-  """The newest checkpoint that loads, skipping corrupt ones with a warning; None if none."""
+  """The newest checkpoint that loads, skipping corrupt ones with a warning; None if none.
+
+  Temporary files of interrupted writes are never loaded; each is named in a warning (the next
+  save removes them).
+  """
   warn = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
+  for tmp in stale_temporaries(directory):
+    warn(f"checkpoint {tmp}: a temporary file of an interrupted write; ignored")
   for path in reversed(list_checkpoints(directory)):
     try:
       return (*load(path, template), path)

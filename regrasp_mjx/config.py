@@ -21,8 +21,12 @@ class EnvConfig:
   """Object asset: cuboid, cylinder, hammer, cuboid_real or cylinder_real."""
   ctrl_dt: float = 0.02
   """Control period in s (the paper does not state it; 50 Hz is a camera-rate loop)."""
-  sim_dt: float = 0.002
-  """Physics timestep in s; ctrl_dt / sim_dt substeps per control step."""
+  sim_dt: float = 0.004
+  """Physics timestep in s; ctrl_dt / sim_dt substeps per control step (5 x 4 ms; 0.002 halves
+  the step and passes the same physics tests at half the speed)."""
+  palm: str = "pads"
+  """Palm contact surface: 'pads' (two sphere pads, the default) or 'box' (the flat palm box,
+  box-box contacts: same friction physics, about half MJX's speed)."""
   episode_steps: int = 150
   """Control steps before an episode is truncated (3 s at 50 Hz; the scripted expert needs at
   most about 90 even at friction 0.5 with the settle phase)."""
@@ -68,9 +72,15 @@ class EnvConfig:
   """Newton line-search iterations (MJX; the MuJoCo C twin uses c_ls_iterations)."""
   c_ls_iterations: int = 50
   """Line-search iterations of the MuJoCo C twin, which is unstable below about 30."""
+  fault_nan_rate: float = 0.0
+  """Testing: per control step, the probability that an environment's physics state is
+  overwritten with NaN before stepping (fault injection; 0 in real use). The episode then ends
+  as non-finite and counts in train/nonfinite. MJX only; the MuJoCo C twin ignores it."""
 
   def __post_init__(self):
     assets.check_object(self.object)
+    if self.palm not in assets.PALMS:
+      raise ValueError(f"unknown palm {self.palm!r}; expected one of {', '.join(assets.PALMS)}")
     ratio = self.ctrl_dt / self.sim_dt
     if self.sim_dt <= 0 or self.ctrl_dt <= 0 or abs(ratio - round(ratio)) > 1e-6:
       raise ValueError(
@@ -99,6 +109,8 @@ class EnvConfig:
       v = getattr(self, name)
       if not (v >= 0 and math.isfinite(v)):
         raise ValueError(f"{name} must be a finite number >= 0, got {v}")
+    if not 0 <= self.fault_nan_rate <= 1:
+      raise ValueError(f"fault_nan_rate must be in [0, 1], got {self.fault_nan_rate}")
 
   @property
   def n_substeps(self) -> int:

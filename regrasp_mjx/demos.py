@@ -21,14 +21,13 @@ Needs numpy and mujoco only (the recorder drives the MuJoCo C twin with the scri
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import pathlib
 import sys
 
 import numpy as np
 
-from regrasp_mjx import __version__, assets, io
+from regrasp_mjx import __version__, assets, cmdline, io
 from regrasp_mjx.config import EnvConfig
 
 SCHEMA_VERSION = 1
@@ -229,9 +228,7 @@ def record_expert(cfg: EnvConfig, episodes: int, seed: int = 0) -> Demos:
 
 
 def main(argv: list[str] | None = None) -> int:
-  p = argparse.ArgumentParser(
-    prog="python -m regrasp_mjx.demos", description=__doc__.split("\n")[0]
-  )
+  p = cmdline.Parser(prog="python -m regrasp_mjx.demos", description=__doc__.split("\n")[0])
   sub = p.add_subparsers(dest="cmd", required=True)
   r = sub.add_parser("record", help="record scripted-expert demonstrations")
   r.add_argument("--episodes", type=int, default=6, help="number of episodes (default 6)")
@@ -254,6 +251,8 @@ def main(argv: list[str] | None = None) -> int:
       return 0
     if args.episodes < 1:
       raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.out.is_dir():
+      raise ValueError(f"--out {args.out}: is a directory, expected a demonstrations .npz path")
     mu, m = args.friction, args.mass_g
     cfg = EnvConfig(
       object=args.object,

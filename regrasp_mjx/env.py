@@ -177,6 +177,10 @@ class RegraspEnv(Env):
     ctrl = task.data.ctrl.at[ids.wrist_act].set(target).at[ids.finger_act].set(finger)
     mx = self.model(task)
     data = task.data.replace(ctrl=ctrl)
+    if cfg.fault_nan_rate > 0:  # static: real programs hold no fault-injection ops
+      fault = jax.random.uniform(jax.random.fold_in(task.key, 1)) < cfg.fault_nan_rate
+      nan = lambda x: jnp.where(fault, jnp.nan, x)  # noqa: E731
+      data = data.replace(qpos=nan(data.qpos), qvel=nan(data.qvel))
     data = jax.lax.fori_loop(0, cfg.n_substeps, lambda _, d: mjx.step(mx, d), data)
 
     finite = jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()

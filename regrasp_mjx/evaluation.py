@@ -354,11 +354,7 @@ def load_policy(spec: str, name: str | None = None) -> Policy:
     if (path / "policy.npz").is_file():
       return _policy_file(path / "policy.npz", name)
     return _checkpoint(path, name)
-  try:
-    with np.load(path, allow_pickle=False) as z:
-      names = set(z.files)
-  except (ValueError, OSError, EOFError) as e:
-    raise ValueError(f"policy {spec}: not a readable .npz ({type(e).__name__}: {e})") from e
+  names = set(io.load_npz(path, "policy"))  # FileFormatError (a ValueError) names the file
   if "__record__" in names:
     return _checkpoint(path, name)
   return _policy_file(path, name)
@@ -959,19 +955,27 @@ def _coerce(field: str, value: Any) -> Any:
 def load_results(path: str | pathlib.Path) -> list[dict[str, Any]]:
   """The records of a ``results.json`` or ``results.csv`` (the same records for both)."""
   path = pathlib.Path(path)
-  if path.suffix == ".json":
-    rows = json.loads(path.read_text())["records"]
-  elif path.suffix == ".csv":
-    with open(path, newline="") as f:
-      rows = list(csv.DictReader(f))
-  else:
+  if path.suffix not in (".json", ".csv"):
     raise ValueError(f"{path}: expected a .json or .csv results file")
+  try:
+    if path.suffix == ".json":
+      rows = json.loads(path.read_text())["records"]
+    else:
+      with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+  except (OSError, ValueError, KeyError, TypeError, csv.Error) as e:  # ValueError: JSON, UTF-8
+    raise ValueError(f"{path}: not a readable results file ({type(e).__name__}: {e})") from e
+  if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+    raise ValueError(f"{path}: records must be a list of objects")
   out = []
   for i, r in enumerate(rows):
     missing = [k for k in RESULT_FIELDS if k not in r]
     if missing:
       raise ValueError(f"{path}: record {i} lacks {', '.join(missing)}")
-    out.append({k: _coerce(k, r[k]) for k in RESULT_FIELDS})
+    try:
+      out.append({k: _coerce(k, r[k]) for k in RESULT_FIELDS})
+    except (TypeError, ValueError) as e:
+      raise ValueError(f"{path}: record {i}: {e}") from e
   return out
 
 

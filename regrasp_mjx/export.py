@@ -8,13 +8,13 @@ docstring). ONNX export is not provided: the numpy file is the deployment format
 
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
 import sys
 
 import numpy as np
 
+from regrasp_mjx import cmdline
 from regrasp_mjx.config import TrainConfig
 from regrasp_mjx.deploy import policy as np_policy
 
@@ -62,14 +62,20 @@ def export_policy(
 
 
 def main(argv=None) -> int:
-  p = argparse.ArgumentParser(
-    prog="python -m regrasp_mjx.export", description=__doc__.split("\n")[0]
-  )
+  p = cmdline.Parser(prog="python -m regrasp_mjx.export", description=__doc__.split("\n")[0])
   p.add_argument("source", type=pathlib.Path, help="a run folder or a checkpoint file")
   p.add_argument("--out", type=pathlib.Path, required=True, help="output policy .npz")
   p.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds (default 0)")
   args = p.parse_args(argv)
   try:
+    if args.seed_index < 0:
+      raise ValueError(f"--seed-index {args.seed_index} out of range: must be >= 0")
+    if args.out.is_dir():
+      raise ValueError(f"--out {args.out}: is a directory, expected a policy .npz path")
+    if not args.source.exists():  # before importing jax: bad input fails in a second
+      raise ValueError(f"{args.source}: no such run folder or checkpoint")
+    if args.source.is_dir() and not (args.source / "config.json").is_file():
+      raise ValueError(f"{args.source}: no config.json; not a regrasp_mjx run folder")
     from regrasp_mjx import run
 
     cfg, ts, ckpt = run.load_run_state(args.source)

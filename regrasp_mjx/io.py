@@ -12,7 +12,6 @@ import json
 import os
 import pathlib
 import tempfile
-import zipfile
 from collections.abc import Mapping
 
 import numpy as np
@@ -36,11 +35,14 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> pathlib.Path:
       f.flush()
       os.fsync(f.fileno())
     os.replace(tmp, path)
-  except BaseException:
+  except BaseException as e:
     try:
       os.unlink(tmp)
     except FileNotFoundError:
       pass
+    if isinstance(e, OSError) and e.filename is None:
+      # os.write and os.fsync errors (ENOSPC, EIO) carry no file name; name the final file.
+      raise OSError(e.errno, e.strerror or str(e), str(path)) from e
     raise
   dir_fd = os.open(path.parent, os.O_RDONLY)
   try:
@@ -65,25 +67,48 @@ def atomic_write_json(path: str | os.PathLike, obj) -> pathlib.Path:
   return atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
+def is_temporary(path: str | os.PathLike) -> bool:
+  """Whether ``path`` is named like atomic_write_bytes's temporary files (``.NAME.*.tmp``)."""
+  name = pathlib.Path(path).name
+  return name.startswith(".") and name.endswith(TMP_SUFFIX)
+
+
 def load_npz(path: str | os.PathLike, what: str = "file") -> dict[str, np.ndarray]:
   """Loads every array of an ``.npz`` with ``allow_pickle=False``.
 
-  Raises FileFormatError naming the file for a missing path, a directory, a truncated or
-  non-zip file, and any object (pickled) array, which numpy refuses to load without pickle.
+  Raises FileFormatError naming the file for a missing path, a directory, a temporary file of an
+  interrupted write, an empty, truncated, damaged or non-zip file (a pickle included: only zip
+  archives reach numpy), and any object (pickled) array, which numpy refuses without pickle.
   """
   path = pathlib.Path(path)
   if not path.exists():
     raise FileFormatError(f"{what} {path}: no such file")
   if path.is_dir():
     raise FileFormatError(f"{what} {path}: is a directory, expected a .npz file")
-  if path.stat().st_size == 0:
+  if is_temporary(path):
+    raise FileFormatError(
+      f"{what} {path}: a temporary file of an interrupted write, not a finished file"
+    )
+  try:
+    with open(path, "rb") as f:
+      head = f.read(4)
+  except OSError as e:
+    raise FileFormatError(f"{what} {path}: unreadable ({type(e).__name__}: {e})") from e
+  if not head:
     raise FileFormatError(f"{what} {path}: file is empty")
+  if head[:1] == b"\x80":
+    raise FileFormatError(f"{what} {path}: a pickle, refused; files are loaded without pickle")
+  if head != b"PK\x03\x04":
+    raise FileFormatError(f"{what} {path}: not a readable .npz (not a zip archive: {head!r})")
   try:
     with np.load(path, allow_pickle=False) as z:
       return {k: z[k] for k in z.files}
-  except ValueError as e:  # numpy: "Object arrays cannot be loaded when allow_pickle=False"
+  except ValueError as e:
+    if "allow_pickle" not in str(e):  # a damaged array header
+      raise FileFormatError(f"{what} {path}: not a readable .npz (ValueError: {e})") from e
+    # numpy: "Object arrays cannot be loaded when allow_pickle=False"
     raise FileFormatError(f"{what} {path}: refused ({e}); files are loaded without pickle") from e
-  except (zipfile.BadZipFile, OSError, EOFError, KeyError) as e:
+  except Exception as e:  # noqa: BLE001 - zipfile and numpy raise many kinds on damaged bytes
     raise FileFormatError(f"{what} {path}: not a readable .npz ({type(e).__name__}: {e})") from e
 
 

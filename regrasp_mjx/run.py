@@ -298,9 +298,15 @@ def train(
       if (
         stop or epoch + 1 == cfg.epochs or time.perf_counter() - last_save >= cfg.checkpoint_every_s
       ):
-        checkpoint.save(
-          ckpt_dir, epoch + 1, ts, {"train_s": train_s, "rows": rows, "config": cfg.to_dict()}
-        )
+        try:
+          checkpoint.save(
+            ckpt_dir, epoch + 1, ts, {"train_s": train_s, "rows": rows, "config": cfg.to_dict()}
+          )
+        except OSError as e:  # disk full, I/O error: the previous checkpoint is intact
+          raise TrainingError(
+            f"cannot write checkpoint {e.filename or ckpt_dir}: {e.strerror or e}; "
+            f"the last good checkpoint is kept in {ckpt_dir}"
+          ) from e
         last_save = time.perf_counter()
       _write_csv(run_dir / "metrics.csv", rows)
       if bar is not None:

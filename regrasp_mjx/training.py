@@ -409,7 +409,9 @@ def shard_batch(ts: TrainState) -> TrainState:
   """
   devices = jax.local_devices()
   if len(devices) == 1:
-    return ts
+    # On the device, as a fresh state is: a state loaded from a checkpoint (numpy) would
+    # otherwise key another compilation of the same programs.
+    return jax.device_put(ts, devices[0])
   mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
   rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
   env_sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(None, "batch"))

@@ -16,9 +16,21 @@ def test_every_object_loads_in_mjx(name):
   m = assets.load_model(name)
   mx = mjx.put_model(m, impl="jax")
   assert mx.nq == m.nq == 4
-  # The object's weight must rest on a contact with the palm (filterparent disabled).
-  palm, obj = m.geom("palm").id, m.geom("object").id
-  assert (palm, obj) in assets.colliding_pairs(m) or (obj, palm) in assets.colliding_pairs(m)
+  # The object's weight must rest on contacts with the palm's pads (filterparent disabled).
+  pairs = {tuple(sorted(p)) for p in assets.colliding_pairs(m)}
+  obj = m.geom("object").id
+  for pad in ("palm_pad_a", "palm_pad_b"):
+    assert tuple(sorted((m.geom(pad).id, obj))) in pairs
+
+
+def test_box_palm_variant_collides_with_the_palm_box():
+  m = assets.load_model("cuboid", palm="box")
+  pairs = {tuple(sorted(p)) for p in assets.colliding_pairs(m)}
+  obj = m.geom("object").id
+  assert tuple(sorted((m.geom("palm").id, obj))) in pairs
+  assert not any(m.geom(pad).id in p for pad in ("palm_pad_a", "palm_pad_b") for p in pairs)
+  with pytest.raises(assets.AssetError, match="unknown palm 'felt'; expected one of pads, box"):
+    assets.load_model("cuboid", palm="felt")
 
 
 @pytest.mark.parametrize("name", assets.object_names())

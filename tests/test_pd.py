@@ -54,6 +54,63 @@ def test_pd_rejects_bad_settings_and_inputs():
     pd.PDController(dt=0.01, max_rate_rad_s=1.0).step(0.0, 4.0)
 
 
+def test_pi_law_hand_computed_and_clamped():
+  c = pd.PDController(kp=0.1, ki=2.0, i_limit_rad=0.03, dt=0.02, max_rate_rad_s=10.0)
+  # step 1: e = 0.5; I = 2 * 0.5 * 0.02 = 0.02; step = 0.05 + 0.02 = 0.07 -> u = 0.07
+  assert c.step(0.5, 0.0).command_rad == pytest.approx(0.07)
+  assert c.integral_rad == pytest.approx(0.02)
+  # step 2: y = 0.05, e = 0.45; I = 0.02 + 2 * 0.45 * 0.02 = 0.038, clamped to 0.03;
+  # step = 0.045 + 0.03 = 0.075 -> u = 0.125
+  assert c.step(0.5, 0.05).command_rad == pytest.approx(0.125)
+  assert c.integral_rad == pytest.approx(0.03)
+  c.pause()  # forgets the derivative memory only
+  assert c.integral_rad == pytest.approx(0.03)
+  c.reset()
+  assert c.integral_rad == 0.0
+
+
+def test_pi_does_not_wind_up_while_saturated():
+  c = pd.PDController(kp=0.1, ki=2.0, dt=0.02, max_rate_rad_s=2.5)  # max step 0.05 rad
+  # e = 0.8: P = 0.08 alone exceeds the 0.05 step, so the integral is not accumulated
+  for _ in range(20):
+    assert c.step(0.8, 0.0).command_rad == pytest.approx(0.05)
+  assert c.integral_rad == 0.0
+  # at the position limit: y = 0.875, r = 0.88, e = 0.005; I would be 200 * 0.005 * 0.02 = 0.02,
+  # step 0.0005 + 0.02 = 0.0205, u = 0.8955 beyond the limit: clipped to 0.88, I stays 0
+  c = pd.PDController(kp=0.1, ki=200.0, dt=0.02, max_rate_rad_s=10.0)
+  assert c.step(0.88, 0.875).command_rad == LIM and c.integral_rad == 0.0
+  # unsaturated, the error accumulates
+  c = pd.PDController(kp=0.1, ki=2.0, dt=0.02, max_rate_rad_s=10.0)
+  c.step(0.5, 0.4)  # e = 0.1: I = 2 * 0.1 * 0.02 = 0.004, u = 0.414, inside: kept
+  assert c.integral_rad == pytest.approx(0.004)
+
+
+def test_integral_removes_the_servo_sag():
+  # A position servo that settles delta short of its command under a load (the simulated
+  # robot's wrist): y_next = u - delta. The P law's fixed point: kp (r - y) = delta, so the
+  # error stays delta / kp = 0.02 / 0.1 = 0.2 rad. The integral takes delta over: error -> 0.
+  delta, r = 0.02, 0.0
+  for ki, expected_error in ((0.0, 0.2), (2.0, 0.0)):
+    c = pd.PDController(kp=0.1, ki=ki, dt=0.02, max_rate_rad_s=10.0)
+    y = 0.45  # the wrist after a grip, tilted; the load pulls it away from level (y grows)
+    for _ in range(500):
+      y = c.step(r, y).command_rad + delta
+    assert abs(r - y) == pytest.approx(expected_error, abs=1e-3), ki
+  with pytest.raises(ValueError, match="ki=-1 must be finite and >= 0"):
+    pd.PDController(ki=-1, dt=0.02, max_rate_rad_s=1.0)
+
+
+def test_hold_freezes_the_integral():
+  c = pd.PDController(kp=0.1, ki=2.0, dt=0.01, max_rate_rad_s=2.0)
+  f = pd.SafetyFilter(c, pd.Watchdog(hold_s=0.1, stop_s=0.5))
+  _tick(f, 0.0, target=0.01, angle=0.0)  # e = 0.01: I = 2 * 0.01 * 0.01 = 0.0002
+  assert c.integral_rad == pytest.approx(0.0002)
+  out = _tick(f, 0.15, target=0.01, angle=0.0, t_fb=0.0)  # feedback late: HOLD
+  assert out.mode is pd.Mode.HOLD and c.integral_rad == pytest.approx(0.0002)
+  out = _tick(f, 0.16, target=0.01, angle=0.0)  # RUN again: accumulates from where it was
+  assert out.mode is pd.Mode.RUN and c.integral_rad == pytest.approx(0.0004)
+
+
 def _filter(hold_s=0.1, stop_s=0.5):
   c = pd.PDController(kp=0.1, dt=0.01, max_rate_rad_s=2.0)
   return pd.SafetyFilter(c, pd.Watchdog(hold_s=hold_s, stop_s=stop_s))

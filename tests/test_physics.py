@@ -41,9 +41,18 @@ def test_mjx_stiction_and_sliding(mjx_trajectories):
     assert a == pytest.approx(a_ref, rel=0.10), f"mu {mu}: a {a:.3f} vs {a_ref:.3f}"
 
 
-@pytest.mark.parametrize("mu", MUS)
-def test_c_twin_stiction_and_sliding(mu):
-  sim = RegraspSim(EnvConfig(friction_range=(mu, mu)))
+@pytest.mark.parametrize(
+  "mu, palm, sim_dt",
+  [
+    (0.1, "pads", 0.004),
+    (0.3, "pads", 0.004),
+    (0.5, "pads", 0.004),
+    (0.3, "box", 0.002),
+    (0.3, "pads", 0.002),
+  ],
+)
+def test_c_twin_stiction_and_sliding(mu, palm, sim_dt):
+  sim = RegraspSim(EnvConfig(friction_range=(mu, mu), palm=palm, sim_dt=sim_dt))
   for d, slides in ((-0.05, False), (0.05, True)):
     sim.reset(goal_mm=FAR_MM)
     theta = float(np.arctan(mu) + d)

@@ -84,7 +84,8 @@ def test_ppo_improves_its_return(tmp_path):
 
 
 def test_resume_equals_uninterrupted(tmp_path):
-  cfg = tiny("gail", epochs=2)
+  # seeds=2, as gail_two_seeds: the same compiled programs (only the epoch count differs).
+  cfg = tiny("gail", seeds=2, epochs=2)
   run.train(cfg, tmp_path / "a", progress=False, log=lambda *_: None)
   run.train(dataclasses.replace(cfg, epochs=1), tmp_path / "b", progress=False, log=lambda *_: None)
   run.train(cfg, tmp_path / "b", resume=True, progress=False, log=lambda *_: None)
@@ -94,7 +95,7 @@ def test_resume_equals_uninterrupted(tmp_path):
 
 
 def test_corrupt_checkpoint_falls_back(tmp_path, capsys):
-  cfg = tiny("gail", epochs=2)
+  cfg = tiny("gail", seeds=2, epochs=2)
   run.train(cfg, tmp_path, progress=False, log=lambda *_: None)
   ckpts = checkpoint.list_checkpoints(tmp_path / "checkpoints")
   assert len(ckpts) == 2

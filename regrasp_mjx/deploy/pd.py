@@ -28,22 +28,34 @@ class PDOutput(NamedTuple):
 
 
 class PDController:
-  """Discrete PD on the wrist angle, producing a position command every ``dt`` seconds.
+  """Discrete PID on the wrist angle, producing a position command every ``dt`` seconds.
 
-  With target ``r`` (first clipped to ±limit), measured angle ``y`` and ``y_prev`` the angle
-  of the previous step::
+  With target ``r`` (first clipped to ±limit), measured angle ``y``, ``y_prev`` the angle of the
+  previous step and ``I`` the integral term (rad, 0 at first)::
 
     e    = r - y
-    step = kp * e - kd * (y - y_prev) / dt        # derivative on measurement; 0 on the first step
+    I    = clip(I + ki * e * dt, -i_limit_rad, +i_limit_rad)
+    step = kp * e + I - kd * (y - y_prev) / dt    # derivative on measurement; 0 on the first step
     step = clip(step, -max_rate_rad_s * dt, +max_rate_rad_s * dt)
     u    = clip(y + step, -limit_rad, +limit_rad)
     v    = (u - y) / dt
 
   The derivative acts on the measurement, not the error (``d e/dt = d r/dt - d y/dt`` with the
   target term dropped), because the policy's target moves in steps and an error derivative would
-  kick the wrist on every one. ``kd`` has units of seconds. ``reset()`` forgets ``y_prev``.
-  Inputs must be finite and the angle plausible, |y| <= ``protocol.WRIST_MEASURED_LIMIT_RAD``
-  (ValueError otherwise); ``SafetyFilter`` guarantees that.
+  kick the wrist on every one. ``kd`` has units of seconds.
+
+  Why an integral: the wrist is a soft position servo under the hand's gravity load, so it sits a
+  deflection ``delta`` away from its command. The P law settles where ``kp * e = delta``, an error
+  of ``delta / kp`` (0.15-0.2 rad at kp = 0.1 in the simulated robot: the wrist never returns to
+  its start). ``I`` takes over ``delta`` and the error goes to 0. ``ki`` is in 1/s; 0 (the
+  default, the paper's PD) switches it off. Anti-windup: ``I`` is clamped to ±``i_limit_rad`` and
+  is not integrated further while the step is saturated at the rate limit or the command at the
+  position limit in the direction ``e`` pushes (conditional integration), so a long ramp or a
+  blocked wrist cannot wind it up. ``reset()`` forgets ``y_prev`` and ``I``; ``pause()`` forgets
+  ``y_prev`` only (``SafetyFilter`` calls it on HOLD, so resuming neither kicks nor loses the
+  load the integral carries). Inputs must be finite and the angle plausible,
+  |y| <= ``protocol.WRIST_MEASURED_LIMIT_RAD`` (ValueError otherwise); ``SafetyFilter``
+  guarantees that.
   """
 
   def __init__(
@@ -51,11 +63,13 @@ class PDController:
     *,
     kp: float = 0.1,
     kd: float = 0.0,
+    ki: float = 0.0,
+    i_limit_rad: float = 0.1,
     dt: float,
     max_rate_rad_s: float,
     limit_rad: float = protocol.WRIST_LIMIT_RAD,
   ):
-    for name, v in (("kp", kp), ("kd", kd)):
+    for name, v in (("kp", kp), ("kd", kd), ("ki", ki), ("i_limit_rad", i_limit_rad)):
       if not (math.isfinite(v) and v >= 0):
         raise ValueError(f"{name}={v} must be finite and >= 0")
     for name, v in (("dt", dt), ("max_rate_rad_s", max_rate_rad_s)):
@@ -63,11 +77,18 @@ class PDController:
         raise ValueError(f"{name}={v} must be finite and > 0")
     if not 0 < limit_rad <= protocol.WRIST_LIMIT_RAD:
       raise ValueError(f"limit_rad={limit_rad} must be in (0, {protocol.WRIST_LIMIT_RAD}]")
-    self.kp, self.kd, self.dt = kp, kd, dt
+    self.kp, self.kd, self.ki, self.i_limit_rad, self.dt = kp, kd, ki, i_limit_rad, dt
     self.max_rate_rad_s, self.limit_rad = max_rate_rad_s, limit_rad
     self._prev_angle: float | None = None
+    self.integral_rad = 0.0
+    """The integral term ``I`` (rad), within ±i_limit_rad."""
 
   def reset(self) -> None:
+    self._prev_angle = None
+    self.integral_rad = 0.0
+
+  def pause(self) -> None:
+    """Forgets the previous angle (no derivative kick on the next step); keeps the integral."""
     self._prev_angle = None
 
   def step(self, target_rad: float, angle_rad: float) -> PDOutput:
@@ -77,12 +98,23 @@ class PDController:
         f" target_rad={target_rad}, angle_rad={angle_rad}"
       )
     target = min(max(target_rad, -self.limit_rad), self.limit_rad)
-    step = self.kp * (target - angle_rad)
+    error = target - angle_rad
+    integral = self.integral_rad
+    if self.ki > 0:
+      lim = self.i_limit_rad
+      integral = min(max(integral + self.ki * error * self.dt, -lim), lim)
+    step = self.kp * error + integral
     if self._prev_angle is not None:
       step -= self.kd * (angle_rad - self._prev_angle) / self.dt
     max_step = self.max_rate_rad_s * self.dt
+    saturated = abs(step) > max_step
     step = min(max(step, -max_step), max_step)
     command = min(max(angle_rad + step, -self.limit_rad), self.limit_rad)
+    saturated |= command != angle_rad + step
+    # Conditional integration: keep the new integral unless the output is saturated and the
+    # error pushes further into the saturation (then it would only wind up).
+    if not (saturated and error * step > 0):
+      self.integral_rad = integral
     self._prev_angle = angle_rad
     return PDOutput(command, (command - angle_rad) / self.dt)
 
@@ -196,7 +228,8 @@ class SafetyFilter:
 
   * RUN: the PD command toward the target; it becomes the *last safe command*.
   * HOLD: the last safe command, velocity 0; before any RUN, the last finite measured angle
-    (stay where you are). The PD's derivative memory is cleared, so resuming RUN does not kick.
+    (stay where you are). The PD's derivative memory is cleared (``pause``), so resuming RUN does
+    not kick; its integral term is kept, frozen while holding.
   * STOP: as HOLD, with the stop flag; latched until ``reset``.
 
   Bad input policy: a finite target outside ±limit is *clamped* (counted ``clamped_target``), a
@@ -288,7 +321,7 @@ class SafetyFilter:
       out = self.pd.step(target_rad, angle_rad)
       self._safe_target, self._grip = out.command_rad, float(grip)
       return SafeCommand(mode, out.command_rad, out.velocity_rad_s, self._grip)
-    self.pd.reset()
+    self.pd.pause()
     hold = self._safe_target if self._safe_target is not None else self._angle
     if hold is not None:
       hold = min(max(hold, -limit), limit)  # a measured angle may lie beyond the command range

@@ -455,6 +455,16 @@ class ControllerConfig:
   """PD proportional gain (the paper's 0.1)."""
   kd: float = 0.0
   """PD derivative gain in s (the paper gives none)."""
+  ki: float = 2.0
+  """PD integral gain in 1/s, applied once the target is fixed (grip and return phases; 0: the
+  paper's P law throughout). The integral takes over the soft wrist servo's deflection under
+  load, which the P law leaves as a 0.15-0.2 rad error, so the wrist holds its angle while the
+  fingers close and gets back to its start (``pd.PDController``). Not during the approach: the
+  policy's target is a ramp there, and an integral on the ramp's lag tilts the wrist further
+  than the policy asked (an offline model of this loop, lead 0.3 s: 12/20 successes with the
+  integral throughout, 20/20 from the grip on; docs/DEPLOY_LOOP.md)."""
+  i_limit_rad: float = 0.1
+  """Anti-windup: the integral term's contribution to a step is clamped to ±this."""
   max_rate_rad_s: float = 2.0
   """The PD command moves at most this fast."""
   hold_s: float = 0.1
@@ -464,10 +474,11 @@ class ControllerConfig:
   grip_radius_mm: float = 10.0
   """Grip once the estimate is this close to the goal (the paper's done condition)."""
   grip_lead_s: float = 0.0
-  """0: grip on the estimate itself (the paper's rule). > 0: grip on where the object will be
-  this long from now, extrapolated with the estimated velocity over the frame's measured age
-  plus the lead; the fingers' closing time (0.15 s) as lead compensates latency and closing
-  (docs/DEPLOY_LOOP.md)."""
+  """0: grip on the estimate itself (the paper's rule). > 0: grip once the object is predicted
+  to have reached the grip window (or passed it) this long from now, extrapolated with the
+  estimated velocity over the frame's measured age plus the lead. The lead covers the
+  fingers' closing time (0.15 s) and the sliding while they clamp an accelerating object: 0.3 s
+  measured best at 30 fps / 30 ms on the new physics (docs/DEPLOY_LOOP.md)."""
   grip_s: float = 0.3
   """Hold the wrist this long after the grip command while the fingers close."""
   approach_timeout_s: float = 3.0
@@ -498,6 +509,9 @@ class ControllerConfig:
     for name in ("grip_radius_mm", "grip_s", "approach_timeout_s", "return_tol_rad"):
       if not getattr(self, name) > 0:
         raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+    for name in ("kp", "kd", "ki", "i_limit_rad"):
+      if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+        raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
     if self.grip_lead_s < 0 or self.return_timeout_s < 0 or self.stop_linger_s < 0:
       raise ValueError("grip_lead_s, return_timeout_s and stop_linger_s must be >= 0")
 
@@ -684,7 +698,12 @@ class Controller:
     """A fresh filter per trial: its latched STOP and remembered angle belong to one trial."""
     cfg = self.cfg
     self.pd = pd.PDController(
-      kp=cfg.kp, kd=cfg.kd, dt=cfg.ctrl_dt_s, max_rate_rad_s=cfg.max_rate_rad_s
+      kp=cfg.kp,
+      kd=cfg.kd,
+      ki=cfg.ki,
+      i_limit_rad=cfg.i_limit_rad,
+      dt=cfg.ctrl_dt_s,
+      max_rate_rad_s=cfg.max_rate_rad_s,
     )
     return pd.SafetyFilter(self.pd, pd.Watchdog(hold_s=cfg.hold_s, stop_s=cfg.stop_s))
 
@@ -850,10 +869,14 @@ class Controller:
         stop_reason = self.safety.watchdog.stop_reason or ""
       elif phase == Phase.APPROACH:
         if fresh and start_rad is not None:
-          predicted = mk.pos_mm
           if cfg.grip_lead_s > 0:
-            predicted += mk.vel_mm_s * (now - mk.t_capture + cfg.grip_lead_s)
-          if abs(predicted - goal_mm) <= cfg.grip_radius_mm:
+            # Reached or passed: a fast object's prediction can jump over the 20 mm window
+            # between two frames, and waiting would only grip further past the goal.
+            predicted = mk.pos_mm + mk.vel_mm_s * (now - mk.t_capture + cfg.grip_lead_s)
+            reached = direction * (predicted - goal_mm) >= -cfg.grip_radius_mm
+          else:
+            reached = abs(mk.pos_mm - goal_mm) <= cfg.grip_radius_mm
+          if reached:
             phase, grip, t_grip, t_phase = Phase.GRIP, 1.0, now, now
             target = float(np.clip(angle, -self.pd.limit_rad, self.pd.limit_rad))
           else:
@@ -879,6 +902,7 @@ class Controller:
         if returned or now - t_phase > cfg.return_timeout_s:
           phase = Phase.DONE
 
+      self.pd.ki = cfg.ki if phase in (Phase.GRIP, Phase.RETURN) else 0.0
       safe = self.safety.step(
         now,
         target_rad=target,
@@ -1019,9 +1043,9 @@ def add_impairment_args(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-  p = argparse.ArgumentParser(
-    prog="python -m regrasp_mjx.deploy.run", description=__doc__.split("\n")[0]
-  )
+  from regrasp_mjx.cmdline import Parser  # usage errors as one line
+
+  p = Parser(prog="python -m regrasp_mjx.deploy.run", description=__doc__.split("\n")[0])
   p.add_argument("--policy", required=True, help="exported policy .npz")
   p.add_argument("--robot", required=True, help="HOST:PORT of the robot (or simrobot)")
   p.add_argument("--camera", required=True, help="udp:HOST:PORT or a camera.open_source spec")
@@ -1035,6 +1059,8 @@ def build_parser() -> argparse.ArgumentParser:
   d = ControllerConfig()
   p.add_argument("--kp", type=float, default=d.kp)
   p.add_argument("--kd", type=float, default=d.kd)
+  p.add_argument("--ki", type=float, default=d.ki, help="PD integral gain, 1/s (0: off)")
+  p.add_argument("--i-limit", type=float, default=d.i_limit_rad, help="integral clamp, rad")
   p.add_argument("--max-rate", type=float, default=d.max_rate_rad_s, help="rad/s")
   p.add_argument("--hold-s", type=float, default=d.hold_s)
   p.add_argument("--stop-s", type=float, default=d.stop_s)
@@ -1067,8 +1093,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
   args = build_parser().parse_args(argv)
   cv2.setNumThreads(1)
-  clock = ScaledClock(args.realtime_factor)
   try:
+    clock = ScaledClock(args.realtime_factor)
+    for flag, out in (("--log", args.log), ("--summary", args.summary)):
+      if out and pathlib.Path(out).is_dir():
+        raise ValueError(f"{flag} {out}: is a directory, expected a file path")
+      if out and not pathlib.Path(out).parent.is_dir():
+        raise ValueError(f"{flag} {out}: folder {pathlib.Path(out).parent} does not exist")
     policy = load_policy(args.policy)
     calib = CameraCalibration.load(args.calibration)
     if args.marker:
@@ -1082,6 +1113,8 @@ def main(argv: Sequence[str] | None = None) -> int:
       ctrl_dt_s=float(policy.metadata["ctrl_dt_s"]),
       kp=args.kp,
       kd=args.kd,
+      ki=args.ki,
+      i_limit_rad=args.i_limit,
       max_rate_rad_s=args.max_rate,
       hold_s=args.hold_s,
       stop_s=args.stop_s,
@@ -1107,6 +1140,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       raise ValueError(f"--trials must be >= 1, got {args.trials}")
     estimator = setup.estimator(calib)
     imp = _impairments(args)
+    cam = open_camera(args.camera, clock=clock, fps=args.camera_fps)
   except (ValueError, OSError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
@@ -1120,7 +1154,6 @@ def main(argv: Sequence[str] | None = None) -> int:
   )
   log = CsvLog(args.log) if args.log else None
   summary = open(args.summary, "w") if args.summary else None  # noqa: SIM115
-  cam = open_camera(args.camera, clock=clock, fps=args.camera_fps)
   if isinstance(cam, UdpFrameSource) and offset is not None:
     cam.clock_offset_s = offset
   code = 0

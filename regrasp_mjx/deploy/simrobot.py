@@ -40,7 +40,6 @@ Imports numpy, OpenCV, mujoco and the standard library only.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import csv
 import dataclasses
@@ -516,21 +515,24 @@ def write_setup(
   return cam, marker
 
 
-def _range(text: str | None) -> tuple[float, float] | None:
+def _range(text: str | None, flag: str = "range") -> tuple[float, float] | None:
   if text is None:
     return None
-  parts = [float(v) for v in text.split(",")]
+  try:
+    parts = [float(v) for v in text.split(",")]
+  except ValueError:
+    parts = []
   if len(parts) == 1:
     parts *= 2
   if len(parts) != 2:
-    raise ValueError(f"expected LO,HI or one value, got {text!r}")
+    raise ValueError(f"{flag} expects LO,HI or one number, got {text!r}")
   return parts[0], parts[1]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-  p = argparse.ArgumentParser(
-    prog="python -m regrasp_mjx.deploy.simrobot", description=__doc__.split("\n")[0]
-  )
+  from regrasp_mjx.cmdline import Parser  # usage errors as one line
+
+  p = Parser(prog="python -m regrasp_mjx.deploy.simrobot", description=__doc__.split("\n")[0])
   p.add_argument("--host", default=link.LOOPBACK, help="bind address (default 127.0.0.1)")
   p.add_argument("--port", type=int, default=0, help="protocol port (0: any free one)")
   p.add_argument("--camera-port", type=int, default=0, help="frame stream port (0: any)")
@@ -553,10 +555,20 @@ def main(argv: Sequence[str] | None = None) -> int:
   args = p.parse_args(argv)
   cv2.setNumThreads(1)
   try:
+    EnvConfig(object=args.object)  # an unknown object is named here, not in a traceback
+    for flag, port in (("--port", args.port), ("--camera-port", args.camera_port)):
+      if not 0 <= port < 65536:
+        raise ValueError(f"{flag} must be in [0, 65535], got {port}")
+    if not 0 <= args.frame_loss <= 1:
+      raise ValueError(f"--frame-loss must be a probability in [0, 1], got {args.frame_loss}")
+    if args.trial_log and pathlib.Path(args.trial_log).is_dir():
+      raise ValueError(f"--trial-log {args.trial_log}: is a directory, expected a CSV file path")
+    if args.write_setup and pathlib.Path(args.write_setup).is_file():
+      raise ValueError(f"--write-setup {args.write_setup}: is a file, expected a folder")
     cfg = SimRobotConfig(
       object=args.object,
-      friction_range=_range(args.friction),
-      mass_range_g=_range(args.mass_g),
+      friction_range=_range(args.friction, "--friction"),
+      mass_range_g=_range(args.mass_g, "--mass-g"),
       grip_latency_s=args.grip_latency_s,
       camera_fps=args.camera_fps,
       camera_latency_s=args.camera_latency_ms / 1000.0,

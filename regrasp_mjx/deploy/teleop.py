@@ -35,7 +35,6 @@ Imports numpy, mujoco (the recorder's twin) and the standard library only.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import csv
 import math
@@ -49,6 +48,7 @@ from typing import IO, TYPE_CHECKING
 
 import numpy as np
 
+from regrasp_mjx import cmdline
 from regrasp_mjx.deploy import link, protocol, run
 
 if TYPE_CHECKING:  # the config pulls in the MuJoCo asset loader: only the recorder needs it
@@ -81,21 +81,25 @@ def csv_source(path: str | os.PathLike) -> Source:
   """Rows ``t_s, wrist_target_rad[, grip]`` (a header row is skipped), each held until the
   next; ends after the last row's time. Raises ValueError naming the file and row."""
   rows: list[tuple[float, float, float]] = []
-  with open(path, newline="") as f:
-    for i, row in enumerate(csv.reader(f)):
-      if not row or row[0].strip().startswith("#"):
-        continue
-      try:
-        vals = [float(v) for v in row]
-      except ValueError:
-        if i == 0:
-          continue  # header
-        raise ValueError(f"{path}: row {i + 1} is not numbers: {row}") from None
-      if len(vals) not in (2, 3) or not all(math.isfinite(v) for v in vals):
-        raise ValueError(f"{path}: row {i + 1} must be 2 or 3 finite numbers, got {row}")
-      if rows and vals[0] < rows[-1][0]:
-        raise ValueError(f"{path}: row {i + 1}: times must not decrease")
-      rows.append((vals[0], vals[1], vals[2] if len(vals) == 3 else 0.0))
+  try:
+    with open(path, newline="") as f:
+      lines = list(csv.reader(f))
+  except (UnicodeDecodeError, csv.Error) as e:
+    raise ValueError(f"{path}: not a text CSV file ({e})") from e
+  for i, row in enumerate(lines):
+    if not row or row[0].strip().startswith("#"):
+      continue
+    try:
+      vals = [float(v) for v in row]
+    except ValueError:
+      if i == 0:
+        continue  # header
+      raise ValueError(f"{path}: row {i + 1} is not numbers: {row}") from None
+    if len(vals) not in (2, 3) or not all(math.isfinite(v) for v in vals):
+      raise ValueError(f"{path}: row {i + 1} must be 2 or 3 finite numbers, got {row}")
+    if rows and vals[0] < rows[-1][0]:
+      raise ValueError(f"{path}: row {i + 1}: times must not decrease")
+    rows.append((vals[0], vals[1], vals[2] if len(vals) == 3 else 0.0))
   if not rows:
     raise ValueError(f"{path}: no rows")
   times = np.array([r[0] for r in rows])
@@ -367,9 +371,7 @@ def _open_source(spec: str, args) -> Source:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-  p = argparse.ArgumentParser(
-    prog="python -m regrasp_mjx.deploy.teleop", description=__doc__.split("\n")[0]
-  )
+  p = cmdline.Parser(prog="python -m regrasp_mjx.deploy.teleop", description=__doc__.split("\n")[0])
   sub = p.add_subparsers(dest="cmd", required=True)
   g = sub.add_parser("glove", help="stream GLOVE wrist targets from a source")
   g.add_argument("--robot", required=True, help="HOST:PORT of a recorder or simrobot")
@@ -402,6 +404,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     clock = run.ScaledClock(args.realtime_factor)
     if args.cmd == "record":
       from regrasp_mjx.config import EnvConfig
+
+      if args.out.is_dir():
+        raise ValueError(f"--out {args.out}: is a directory, expected a demonstrations .npz path")
 
       cfg = EnvConfig(object=args.object, obs_velocities=args.obs_velocities)
       with Recorder(cfg, bind=(args.host, args.port), seed=args.seed, clock=clock) as rec:

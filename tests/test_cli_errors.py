@@ -1,0 +1,170 @@
+"""Every command given bad input fails fast: exit status 2, one ``error: ...`` line, no traceback.
+
+Each command of the project (``train.py``, ``eval.py``, ``python -m regrasp_mjx.export``,
+``regrasp_mjx.demos``, ``regrasp_mjx.deploy.calibrate|run|simrobot|teleop``; the bench scripts
+are exempt) gets a missing file, a directory where a file belongs (or a file where a folder
+belongs), out-of-range numbers and unknown names. All are real subprocesses, run concurrently,
+and must fail before anything is compiled: the whole table takes seconds, not minutes.
+"""
+
+import os
+import pathlib
+import pickle
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+POLICY = ROOT / "policies" / "gail_cuboid.npz"
+
+
+def _first_line_only(err: str) -> list[str]:
+  # mujoco.mjx prints "Failed to import warp" on import when warp is absent: not ours.
+  return [line for line in err.splitlines() if line.strip() and "warp" not in line]
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+  """A folder with one of each kind of bad input, and the valid files the commands also need."""
+  from regrasp_mjx.deploy.calibrate import CameraCalibration
+  from regrasp_mjx.deploy.run import MarkerSetup
+  from regrasp_mjx.deploy.synthetic import HandScene
+
+  d = tmp_path_factory.mktemp("cli")
+  (d / "folder").mkdir()
+  (d / "text.txt").write_text("not what any command reads\n")
+  (d / "pickle.npz").write_bytes(pickle.dumps({"a": 1}))
+  (d / "truncated.npz").write_bytes(POLICY.read_bytes()[:300])
+  K = [[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]]
+  CameraCalibration(np.array(K), np.zeros(5), (640, 480)).save(d / "camera.json")
+  MarkerSetup.from_scene(HandScene()).save(d / "marker.json")
+  (d / "run").mkdir()
+  (d / "run" / "config.json").write_bytes(pickle.dumps({"algo": "gail"}))
+  return d
+
+
+def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
+  """(command line, the text or texts the one error line must contain)."""
+  missing = str(d / "missing.npz")
+  folder, text = str(d / "folder"), str(d / "text.txt")
+  train = [sys.executable, str(ROOT / "train.py")]
+  ev = [sys.executable, str(ROOT / "eval.py")]
+  export = [sys.executable, "-m", "regrasp_mjx.export"]
+  demos = [sys.executable, "-m", "regrasp_mjx.demos"]
+  calib = [sys.executable, "-m", "regrasp_mjx.deploy.calibrate"]
+  deploy = [sys.executable, "-m", "regrasp_mjx.deploy.run"]
+  ok_deploy = [
+    "--policy",
+    str(POLICY),
+    "--robot",
+    "127.0.0.1:9",
+    "--camera",
+    "udp:127.0.0.1:9",
+    "--calibration",
+    str(d / "camera.json"),
+    "--marker",
+    str(d / "marker.json"),
+  ]
+
+  def deploy_with(**kw):
+    argv = list(ok_deploy)
+    for k, v in kw.items():
+      flag = "--" + k.replace("_", "-")
+      if flag in argv:
+        argv[argv.index(flag) + 1] = v
+      else:
+        argv += [flag, v]
+    return deploy + argv
+
+  sim = [sys.executable, "-m", "regrasp_mjx.deploy.simrobot", "--duration-s", "0.5"]
+  teleop = [sys.executable, "-m", "regrasp_mjx.deploy.teleop"]
+  glove = teleop + ["glove", "--robot", "127.0.0.1:9", "--duration-s", "0.5"]
+  return [
+    # train.py (test_training covers --num-envs -4, --object anvil, --demos missing.npz, ...)
+    (train + ["--demos", folder], (folder, "is a directory")),
+    (train + ["--out", text], (text, "is a file, not a folder")),
+    (train + ["--resume", str(d / "run")], "run/config.json: not a valid run config"),
+    (train + ["--env.fault-nan-rate", "2"], "fault_nan_rate must be in [0, 1], got 2.0"),
+    (train + ["--algo", "dqn"], "invalid choice: 'dqn'"),
+    (train + ["--frobnicate"], "unrecognized arguments: --frobnicate"),
+    # eval.py (test_eval covers unknown objects, bad masses and missing paths; each process
+    # imports jax before it checks a policy, so the list is short)
+    (ev + [str(d / "truncated.npz")], "truncated.npz: not a readable .npz"),
+    (ev + [str(d / "pickle.npz")], "pickle.npz: a pickle, refused"),
+    (ev + [str(POLICY), "--out", text], (text, "is a file, not a folder")),
+    (ev + ["--frobnicate"], "unrecognized arguments: --frobnicate"),
+    # python -m regrasp_mjx.export
+    (export + [missing, "--out", str(d / "p.npz")], "no such run folder or checkpoint"),
+    (export + [folder, "--out", str(d / "p.npz")], "no config.json"),
+    (export + [folder, "--out", str(d / "p.npz"), "--seed-index", "-1"], "--seed-index -1"),
+    (export + [folder, "--out", folder], (folder, "is a directory")),
+    (export + [folder], "the following arguments are required: --out"),
+    # python -m regrasp_mjx.demos record|validate
+    (demos + ["validate", folder], (folder, "is a directory")),
+    (demos + ["record", "--friction", "-1", "--out", str(d / "x.npz")], "friction_range must"),
+    (demos + ["record", "--object", "anvil", "--out", str(d / "x.npz")], "unknown object"),
+    (demos + ["record", "--out", folder], (folder, "is a directory")),
+    (demos + ["replay"], "invalid choice: 'replay'"),
+    # python -m regrasp_mjx.deploy.calibrate (test_calibrate covers missing files, bad boards)
+    (calib + [folder], (folder, "holds no images")),  # a folder is fine, an empty one not
+    (calib + [text, "--square-mm", "-3"], "square size must be a positive number"),
+    (calib + [text, "--frobnicate"], "unrecognized arguments: --frobnicate"),
+    # python -m regrasp_mjx.deploy.run
+    (deploy_with(policy=missing), (missing, "no such file")),
+    (deploy_with(policy=folder), (folder, "is a directory")),
+    (deploy_with(calibration=folder), (folder, "Is a directory")),
+    (deploy_with(marker=missing), (missing, "No such file")),
+    (deploy_with(log=folder), (folder, "is a directory")),
+    (deploy_with(summary=folder), (folder, "is a directory")),
+    (deploy_with(camera=missing), (missing, "no such file")),
+    (deploy_with(goals="5000"), "--goals must be finite"),
+    (deploy_with(realtime_factor="0"), "realtime factor"),
+    (deploy_with(frobnicate="1"), "unrecognized arguments: --frobnicate"),
+    # python -m regrasp_mjx.deploy.simrobot
+    (sim + ["--object", "anvil"], "unknown object 'anvil'"),
+    (sim + ["--port", "99999"], "--port must be in [0, 65535], got 99999"),
+    (sim + ["--frame-loss", "2"], "--frame-loss must be a probability in [0, 1], got 2.0"),
+    (sim + ["--friction", "x,y"], "--friction expects LO,HI or one number, got 'x,y'"),
+    (sim + ["--trial-log", folder], (folder, "is a directory")),
+    (sim + ["--write-setup", text], (text, "is a file")),
+    (sim + ["--frobnicate"], "unrecognized arguments: --frobnicate"),
+    # python -m regrasp_mjx.deploy.teleop glove|keyboard|record
+    (glove + ["--source", f"csv:{missing}"], (missing, "No such file")),
+    (glove + ["--source", f"csv:{folder}"], (folder, "Is a directory")),
+    (glove + ["--source", f"csv:{d / 'pickle.npz'}"], "pickle.npz: not a text CSV file"),
+    (glove + ["--amplitude-rad", "5"], "amplitude <= 0.88"),
+    (teleop + ["record", "--out", folder, "--timeout-s", "0.5"], (folder, "is a directory")),
+    (teleop + ["record", "--out", str(d / "t.npz"), "--object", "anvil"], "unknown object"),
+    (teleop + ["mouse"], "invalid choice: 'mouse'"),
+  ]
+
+
+def _run(argv: list[str]) -> subprocess.CompletedProcess:
+  env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT)}
+  try:
+    return subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=90)
+  except subprocess.TimeoutExpired as e:
+    return subprocess.CompletedProcess(argv, -9, e.stdout or "", f"timed out: {e.stderr}")
+
+
+def test_every_command_rejects_bad_input_in_one_line(files):
+  cases = _cases(files)
+  with ThreadPoolExecutor(3) as pool:
+    results = list(pool.map(_run, [argv for argv, _ in cases]))
+  failures = []
+  for (argv, want), r in zip(cases, results, strict=True):
+    lines = _first_line_only(r.stderr)
+    ok = (
+      r.returncode == 2
+      and "Traceback" not in r.stderr
+      and len(lines) == 1
+      and lines[0].startswith("error: ")
+      and all(w in lines[0] for w in ((want,) if isinstance(want, str) else want))
+    )
+    if not ok:
+      cmd = " ".join(a.replace(str(files), "D") for a in argv[1:])
+      failures.append(f"{cmd}\n  -> rc {r.returncode}, want {want!r}, stderr: {r.stderr[-800:]}")
+  assert not failures, f"{len(failures)} of {len(cases)} failed:\n" + "\n".join(failures)
