@@ -30,7 +30,7 @@ for job in "$@"; do
       # The default grid (Table 4 + hammer + Table 1 objects, 50 trials) for the GAIL, PPO and BC
       # runs of the jobs above and the expert: a cold invocation, then one served by the cache.
       for i in 1 2; do
-        python3 eval.py /tmp/run_${GAIL_RUN:-gail}/policy.npz /tmp/run_ppo/policy.npz /tmp/run_bc/policy.npz \
+        python3 eval.py ${POLICIES:-/tmp/run_gail/policy.npz /tmp/run_ppo/policy.npz /tmp/run_bc/policy.npz} \
           --out "$out/eval$i" --cache /tmp/jaxcache_eval 2>&1 | grep -v warp | tee -a "$out/log.txt"
       done ;;
     brax_ppo) timeout 200 python3 bench/brax_ppo.py --randomize --timesteps 30000000 --out "$out/brax_ppo.json" 2>&1 | grep -v warp | tail -25 | tee -a "$out/log.txt" ;;

@@ -7,7 +7,7 @@ them inside ``step``, so one batch mixes frictions and masses in one compiled pr
 cannot share a batch: each object has other geom types and collision functions, so MJX compiles
 one program per object, reused for every friction and mass.
 
-Control: one control step is ``ctrl_dt / sim_dt`` physics steps (default 10 x 2 ms = 20 ms).
+Control: one control step is ``ctrl_dt / sim_dt`` physics steps (default 5 x 4 ms = 20 ms).
 """
 
 from __future__ import annotations

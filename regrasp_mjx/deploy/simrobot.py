@@ -8,8 +8,9 @@ and serves until SIGINT/SIGTERM or ``--duration-s``.
 
 What it does, on the clock ``run.ScaledClock(--realtime-factor)``:
 
-- **Physics** runs in the twin's 2 ms substeps and is advanced to whatever time something needs
-  the state (a control tick, a camera exposure), so it tracks the clock exactly.
+- **Physics** runs in the twin's ``sim_dt`` substeps (4 ms by default) and is advanced to
+  whatever time something needs the state (a control tick, a camera exposure), so it tracks the
+  clock exactly.
 - **Control ticks** every ``ctrl_dt`` (20 ms): the newest accepted COMMAND (or GLOVE) sets the
   wrist servo target and the grip; a FEEDBACK (wrist angle, velocity, grip closure, faults)
   stamped with the tick's time goes to the controller. STOP brakes the wrist where it is for as
@@ -286,7 +287,7 @@ class SimRobot:
     self._timed_out = False
 
   def _advance_to(self, t: float) -> None:
-    """Steps the physics in 2 ms substeps up to clock time ``t`` (never backwards)."""
+    """Steps the physics in ``sim_dt`` substeps up to clock time ``t`` (never backwards)."""
     dt = self.env_cfg.sim_dt
     n = int((t - self._t_phys) / dt + 1e-9)
     if n > 0:
