@@ -122,7 +122,7 @@ def load_model(name: str = "cuboid", palm: str = "pads") -> mujoco.MjModel:
   """Compiles the hand with object ``name`` and checks that MJX supports every contact pair.
 
   ``palm="box"`` makes the palm box the contact surface instead of the two pads (same friction,
-  same support for a rail-bound object; MJX's box-box collision costs about twice as much).
+  same support for a rail-bound object; MJX's box-box collision is the costlier pair).
   """
   if palm not in PALMS:
     raise AssetError(f"unknown palm {palm!r}; expected one of {', '.join(PALMS)}")

@@ -22,11 +22,12 @@ class EnvConfig:
   ctrl_dt: float = 0.02
   """Control period in s (the paper does not state it; 50 Hz is a camera-rate loop)."""
   sim_dt: float = 0.004
-  """Physics timestep in s; ctrl_dt / sim_dt substeps per control step (5 x 4 ms; 0.002 halves
-  the step and passes the same physics tests at half the speed)."""
+  """Physics timestep in s; ctrl_dt / sim_dt substeps per control step (5 x 4 ms; 0.002, the
+  first release's, passes the same physics tests with twice the physics steps)."""
   palm: str = "pads"
   """Palm contact surface: 'pads' (two sphere pads, the default) or 'box' (the flat palm box,
-  box-box contacts: same friction physics, about half MJX's speed)."""
+  box-box contacts: same friction physics; with 2 ms steps, a third of the default's H100
+  throughput, BENCHMARKS.md)."""
   episode_steps: int = 150
   """Control steps before an episode is truncated (3 s at 50 Hz; the scripted expert needs at
   most about 90 even at friction 0.5 with the settle phase)."""
