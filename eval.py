@@ -194,6 +194,10 @@ def main(argv=None) -> int:
     print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
     return 2
 
+  from regrasp_mjx import cmdline
+
+  if not args.no_plots:
+    cmdline.preload("matplotlib.pyplot")  # while the programs load and run
   import jax
 
   args.cache.mkdir(parents=True, exist_ok=True)
@@ -203,18 +207,22 @@ def main(argv=None) -> int:
 
   try:
     policies = ev.load_policies(args.policies)
-    result = ev.Evaluator().sweep(policies, grid, env_cfg, video=args.video, log=print)
+    evaluator = ev.Evaluator(program_dir=args.cache / "regrasp_programs")
+    result = evaluator.sweep(policies, grid, env_cfg, video=args.video, log=print)
   except ValueError as e:
     print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
     return 2
+  t_write = time.perf_counter()
   paths = ev.write_outputs(result, args.out, plots=not args.no_plots)
+  write_s = time.perf_counter() - t_write
   print()
   print(f"criterion: {ev.criterion_text(grid, env_cfg)}")
   print(ev.format_table(result.records, "success"))
   print()
   n_trials = len(result.policies) * sum(len(r.friction) for r in result.runs)
   print(
-    f"compile {result.compile_s:.1f} s ({result.compiled} of {result.programs} programs compiled), "
+    f"compile {result.compile_s:.1f} s ({result.compiled} of {result.programs} programs compiled, "
+    f"{result.loaded} of them read from the program store untraced), "
     f"sweep run {result.run_s:.1f} s for {n_trials} trials ({jax.devices()[0].device_kind})"
   )
   if args.video > 0:
@@ -225,7 +233,12 @@ def main(argv=None) -> int:
       return 2
   plots = "" if args.no_plots else ", heat maps and trajectory plots"
   print(f"wrote {paths['table']}, {paths['json'].name}, {paths['csv'].name}{plots} in {args.out}")
-  print(f"total wall time {time.perf_counter() - wall0:.1f} s")
+  total = time.perf_counter() - wall0
+  rest = total - result.compile_s - result.run_s - write_s
+  print(
+    f"total wall time {total:.1f} s: programs {result.compile_s:.1f} s, sweep {result.run_s:.1f} s, "
+    f"writing results {write_s:.1f} s, start-up and the rest {rest:.1f} s"
+  )
   return 0
 
 

@@ -10,15 +10,18 @@ Ends by printing the evaluation success rate over random goals and where the run
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import pathlib
-import sys
 import time
 
-from regrasp_mjx import cli, cmdline
-from regrasp_mjx.config import ALGOS, PRESETS, TrainConfig
+_START = time.perf_counter()  # before the imports: "total" counts the whole process
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import pathlib  # noqa: E402
+import sys  # noqa: E402
+
+from regrasp_mjx import cli, cmdline  # noqa: E402
+from regrasp_mjx.config import ALGOS, PRESETS, TrainConfig  # noqa: E402
 
 DEFAULT_CACHE = pathlib.Path.home() / ".cache" / "regrasp_mjx" / "jax"
 
@@ -137,7 +140,15 @@ def main(argv=None) -> int:
     f"{cfg.algo} on {cfg.env.object}: eval success {succ} over {cfg.eval_envs} random goals "
     f"after {res.epochs} epochs, {res.env_steps:,.0f} env steps"
   )
-  print(f"compile {res.compile_s:.1f} s, training {res.train_s:.1f} s, total {res.wall_s:.1f} s")
+  total = time.perf_counter() - _START
+  print(
+    f"compile {res.compile_s:.1f} s, training {res.train_s:.1f} s, evaluation {res.eval_s:.1f} s, "
+    f"logging, checkpoints and export {res.host_s:.1f} s, total {total:.1f} s "
+    f"(start-up {total - res.wall_s:.1f} s)"
+  )
+  stats = getattr(jax.devices()[0], "memory_stats", lambda: None)() or {}
+  if stats.get("peak_bytes_in_use"):
+    print(f"peak device memory {stats['peak_bytes_in_use'] / 2**30:.2f} GiB")
   nonfinite = _nonfinite_count(res.run_dir / "metrics.csv")
   if nonfinite:
     print(f"non-finite physics states: {nonfinite:,.0f} (each ended its episode and was reset)")

@@ -100,6 +100,9 @@ def main():
     "time_to_target_s": hit["wall_s"] if hit else None,
     "steps_to_target": hit["step"] if hit else None,
     "best_eval_success": max(r["eval_success"] for r in log) if log else None,
+    "peak_device_bytes": (getattr(jax.devices()[0], "memory_stats", lambda: None)() or {}).get(
+      "peak_bytes_in_use"
+    ),
   }
   print(json.dumps(summary, indent=1))
   if args.out:

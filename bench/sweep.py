@@ -5,7 +5,9 @@ policies unless --policies names real ones; untrained, they rarely grip and most
 the 150-step timeout, so this is the sweep's worst case. Each repeat runs the whole grid through
 one Evaluator and prints its compile time (lower + compile of the programs not yet compiled:
 zero on the second repeat) apart from its run time; then the total wall time, imports and
-environment construction included. No persistent compilation cache, so compile times are real.
+environment construction included. No persistent compilation cache unless --cache (then also
+eval.py's program store), so compile times are real; --workers compares running the programs
+one at a time with running them at once.
 
   python bench/sweep.py --out bench/results/sweep_gpu.json       # full: 5 objects x 9 cells x 50
   python bench/sweep.py --objects cuboid cylinder --trials 10    # reduced, for a 2-core CPU
@@ -62,6 +64,19 @@ def main() -> None:
   p.add_argument("--mass", nargs="+", type=float, default=list(ev.DEFAULT_MASS_G))
   p.add_argument("--trials", type=int, default=ev.DEFAULT_TRIALS)
   p.add_argument("--repeats", type=int, default=2)
+  p.add_argument(
+    "--workers",
+    type=int,
+    nargs="+",
+    default=[0],
+    help="programs run at once (0: the Evaluator's default); several values alternate per repeat",
+  )
+  p.add_argument(
+    "--cache",
+    type=pathlib.Path,
+    default=None,
+    help="JAX persistent cache and program store, as eval.py's --cache (default: none)",
+  )
   p.add_argument("--out", type=pathlib.Path, default=None, help="JSON output path")
   args = p.parse_args()
 
@@ -75,7 +90,12 @@ def main() -> None:
     policies = random_policies() + [ev.expert_policy()]
   else:
     policies = ev.load_policies(args.policies)
-  evaluator = ev.Evaluator()
+  program_dir = None
+  if args.cache is not None:
+    jax.config.update("jax_compilation_cache_dir", str(args.cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    program_dir = args.cache / "regrasp_programs"
+  evaluator = ev.Evaluator(program_dir=program_dir)
   device = jax.devices()[0]
   n_trials = len(policies) * len(grid.objects) * grid.cells_per_object * grid.trials
   print(
@@ -84,12 +104,14 @@ def main() -> None:
   )
   repeats = []
   for i in range(args.repeats):
+    workers = args.workers[i % len(args.workers)]
     t0 = time.perf_counter()
-    res = evaluator.sweep(policies, grid)
+    res = evaluator.sweep(policies, grid, workers=workers or None)
     wall = time.perf_counter() - t0
     env_steps = sum(r.loop_steps * len(r.policies) * len(r.friction) for r in res.runs)
     row = {
       "repeat": i,
+      "workers": workers or "default",
       "compile_s": round(res.compile_s, 2),
       "run_s": round(res.run_s, 3),
       "sweep_wall_s": round(wall, 2),
@@ -107,7 +129,7 @@ def main() -> None:
     }
     repeats.append(row)
     print(
-      f"repeat {i}: compile {row['compile_s']:.1f} s ({res.compiled} of {res.programs} programs), "
+      f"repeat {i} (workers {row['workers']}): compile {row['compile_s']:.1f} s ({res.compiled} of {res.programs} programs), "
       f"run {row['run_s']:.2f} s ({env_steps:,} env steps, {row['env_steps_per_s']:,}/s), "
       f"sweep wall {wall:.1f} s; mean success {row['success']}"
     )

@@ -3,13 +3,15 @@
 argparse's own errors (an unknown flag, an invalid choice, a missing argument) print a usage
 block first, which for ``train.py`` runs to a hundred lines; ``Parser`` prints only the error
 line, as the commands do for the errors they find themselves. Standard library only, so the
-deployment package uses it too.
+deployment package uses it too. ``preload`` is the commands' other start-up helper.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
+import threading
 
 
 class Parser(argparse.ArgumentParser):
@@ -18,3 +20,28 @@ class Parser(argparse.ArgumentParser):
   def error(self, message: str):
     print(f"error: {' '.join(message.split())}", file=sys.stderr)
     sys.exit(2)
+
+
+def preload(*modules: str) -> threading.Thread:
+  """Imports ``modules`` in a background thread and returns it (join it before use).
+
+  matplotlib and TensorBoard's writer take a second or more each to import; XLA compiles and
+  runs outside the GIL, so importing them meanwhile takes them off a command's wall-clock time.
+  ``matplotlib.pyplot`` is imported with the Agg backend. Missing modules are skipped (the
+  caller's own import then reports or tolerates them).
+  """
+
+  def work():
+    for name in modules:
+      try:
+        if name == "matplotlib.pyplot":
+          import matplotlib
+
+          matplotlib.use("Agg")
+        importlib.import_module(name)
+      except ImportError:
+        pass
+
+  thread = threading.Thread(target=work, name="regrasp_mjx-preload", daemon=True)
+  thread.start()
+  return thread

@@ -374,6 +374,9 @@ class TrainConfig:
       updates_per_epoch=2,
       epochs=60,
       eval_envs=1000,
+      # An evaluation of 1,000 trials costs about as much as 1.7 epochs (150 sequential steps
+      # against 64): every second epoch halves that share of the time to success.
+      eval_every=2,
       ppo=PPOConfig(num_minibatches=8, update_epochs=2),
     )
     return cls(**{**base, **kw})

@@ -28,6 +28,8 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import hashlib
+import importlib.metadata
 import io as _io
 import itertools
 import json
@@ -592,6 +594,48 @@ def make_rollout(env, paper_steps: int) -> Callable[..., RolloutOutput]:
   return rollout
 
 
+# ------------------------------------------------------------------------ the program store
+@functools.cache
+def _register_export_types() -> None:
+  """Lets ``jax.export`` serialize the rollout's argument and result trees."""
+  from jax import export
+
+  for cls in (PolicyBatch, TrialSummary, RolloutOutput):
+    export.register_namedtuple_serialization(cls, serialized_name=f"regrasp_mjx.{cls.__name__}")
+
+
+@functools.cache
+def _code_fingerprint() -> str:
+  """A hash of the project's source and assets and of the jax and MuJoCo versions."""
+  h = hashlib.sha256()
+  pkg = pathlib.Path(__file__).resolve().parent
+  for root in (pkg, assets.ASSETS_DIR):
+    for f in sorted(root.rglob("*")):
+      if f.is_file() and f.suffix in (".py", ".xml", ".stl", ".obj", ".msh", ".png"):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+  for dist in ("jax", "jaxlib", "mujoco", "mujoco-mjx"):
+    try:
+      version = importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+      version = "-"
+    h.update(f"{dist}={version};".encode())
+  return h.hexdigest()
+
+
+def _program_key(cfg: EnvConfig, paper_steps: int, args: tuple) -> str:
+  """The program store's file key of one rollout program."""
+  leaves, tree = jax.tree.flatten(args)
+  shapes = [(np.shape(x), str(np.asarray(x).dtype)) for x in leaves]
+  dev = jax.devices()[0]
+  desc = json.dumps(
+    [cfg.to_dict(), paper_steps, str(tree), shapes, dev.platform, dev.device_kind],
+    sort_keys=True,
+    default=str,
+  )
+  return hashlib.sha256((_code_fingerprint() + desc).encode()).hexdigest()[:32]
+
+
 # --------------------------------------------------------------------------------- the sweep
 @dataclasses.dataclass
 class ObjectRun:
@@ -633,11 +677,13 @@ class SweepResult:
   compile_s: float
   """Time compiling programs not already in this Evaluator (lower + compile, exactly)."""
   run_s: float
-  """Time running the compiled programs, results on the host."""
+  """Wall-clock time running the compiled programs, results on the host."""
   programs: int
   """Distinct programs this sweep ran."""
   compiled: int
   """Of those, how many were compiled by this sweep."""
+  loaded: int = 0
+  """Of those, how many were read from the Evaluator's program store instead of traced."""
 
 
 RESULT_FIELDS: dict[str, type] = {
@@ -768,9 +814,14 @@ class Evaluator:
   goals, seeds or policy weights included, runs without compiling.
   """
 
-  def __init__(self):
+  def __init__(self, program_dir: str | pathlib.Path | None = None):
     self._envs: dict[EnvConfig, Any] = {}
     self._programs: dict[tuple, Any] = {}
+    self.program_dir = pathlib.Path(program_dir) if program_dir is not None else None
+    """Where traced programs are kept (``jax.export``), so that a later process skips tracing
+    them; None: trace every program (XLA's persistent cache still spares compiling it)."""
+    self.loaded = 0
+    """Programs taken from program_dir instead of traced, over this Evaluator's life."""
 
   def env(self, cfg: EnvConfig) -> RegraspEnv:
     """The (cached) MJX environment of cfg."""
@@ -803,14 +854,42 @@ class Evaluator:
     for cfg, _, _ in todo.values():
       self.env(cfg)  # host work (MJCF, put_model), not compilation
     t0 = time.perf_counter()
-    lowered = [
-      jax.jit(make_rollout(self.env(cfg), steps)).lower(*args) for cfg, steps, args in todo.values()
-    ]
+    lowered = [self._lower(cfg, steps, args) for cfg, steps, args in todo.values()]
     workers = max(1, min(len(lowered), os.cpu_count() or 1))
     with ThreadPoolExecutor(workers) as pool:
       compiled = list(pool.map(lambda lo: lo.compile(), lowered))
     self._programs.update(zip(todo, compiled, strict=True))
     return len(todo), time.perf_counter() - t0
+
+  def _lower(self, cfg: EnvConfig, paper_steps: int, args: tuple):
+    """The lowered rollout: traced, or rebuilt from program_dir without tracing.
+
+    Tracing a rollout (a full MJX step inside a while loop, vmapped) costs seconds of Python;
+    ``jax.export`` keeps the traced StableHLO in program_dir under a key of the program's
+    configuration, argument shapes, the project's source and assets, and the versions of jax
+    and MuJoCo, so that a change to any of them traces anew. A program that cannot be
+    exported or read back is traced as without program_dir.
+    """
+    if self.program_dir is None:
+      return jax.jit(make_rollout(self.env(cfg), paper_steps)).lower(*args)
+    from jax import export
+
+    _register_export_types()
+    path = self.program_dir / f"rollout_{_program_key(cfg, paper_steps, args)}.jaxexport"
+    exp = None
+    if path.is_file():
+      try:
+        exp = export.deserialize(bytearray(path.read_bytes()))
+        self.loaded += 1
+      except Exception:  # a truncated or foreign file: trace it again
+        exp = None
+    if exp is None:
+      try:
+        exp = export.export(jax.jit(make_rollout(self.env(cfg), paper_steps)))(*args)
+        io.atomic_write_bytes(path, exp.serialize())
+      except (ImportError, ValueError, OSError):  # no flatbuffers, unexportable, read-only dir
+        return jax.jit(make_rollout(self.env(cfg), paper_steps)).lower(*args)
+    return jax.jit(exp.call).lower(*args)
 
   def program(self, cfg: EnvConfig, paper_steps: int, args: tuple) -> Any:
     """The compiled rollout for these argument shapes (compiled now if not cached)."""
@@ -824,9 +903,13 @@ class Evaluator:
     env: EnvConfig | None = None,
     video: int = 0,
     log: Callable[[str], None] | None = None,
+    workers: int | None = None,
   ) -> SweepResult:
     """Runs every policy over the grid; ``env`` sets everything the grid does not (episode
-    length, settle steps, solver...). ``video`` trials per policy keep their full qpos."""
+    length, settle steps, solver...). ``video`` trials per policy keep their full qpos.
+
+    ``workers``: programs run at once from host threads (None: all of them on a GPU, one at a
+    time on a CPU). ``run_s`` is the wall-clock time of running them all."""
     base = env or EnvConfig()
     check_policies(policies, base)
     if grid.goals_mm is not None and max(abs(g) for g in grid.goals_mm) >= base.drop_distance_mm:
@@ -848,24 +931,43 @@ class Evaluator:
           jobs.append((group, args))
         units.append((setting, obj, cfg, trials, vk, jobs))
     all_jobs = [(u[2], base.episode_steps, args) for u in units for _, args in u[5]]
+    loaded0 = self.loaded
     n_compiled, compile_s = self.compile(all_jobs)
     if log and n_compiled:
       log(f"compiled {n_compiled} programs in {compile_s:.1f} s")
-    runs, records, run_s = [], [], 0.0
-    for setting, obj, cfg, trials, vk, jobs in units:
-      parts = []
-      for group, args in jobs:
-        prog = self.program(cfg, base.episode_steps, args)
-        t0 = time.perf_counter()
-        out = jax.device_get(jax.block_until_ready(prog(*args)))
-        dt = time.perf_counter() - t0
-        run_s += dt
-        parts.append((group, out))
-        if log:
-          log(
-            f"{obj}, {_setting_label(setting)}: {len(group)} policies x "
-            f"{len(trials['friction'])} trials, {int(out.steps)} steps in {dt:.2f} s"
-          )
+    flat = [(ui, group, args) for ui, u in enumerate(units) for group, args in u[5]]
+
+    def execute(job):
+      ui, group, args = job
+      prog = self.program(units[ui][2], base.episode_steps, args)
+      t0 = time.perf_counter()
+      out = jax.device_get(jax.block_until_ready(prog(*args)))
+      return out, time.perf_counter() - t0
+
+    if workers is None:
+      # Each rollout is a while loop of small kernels that waits on the host for every
+      # iteration's condition: on a GPU, programs launched from several threads fill each
+      # other's gaps. A CPU's cores are already all in use by one program.
+      workers = 1 if jax.default_backend() == "cpu" else len(flat)
+    t0 = time.perf_counter()
+    if workers > 1 and len(flat) > 1:
+      with ThreadPoolExecutor(min(workers, len(flat))) as pool:
+        outs = list(pool.map(execute, flat))
+    else:
+      outs = [execute(job) for job in flat]
+    run_s = time.perf_counter() - t0
+    by_unit: dict[int, list] = {}
+    for (ui, group, _), (out, dt) in zip(flat, outs, strict=True):
+      by_unit.setdefault(ui, []).append((group, out))
+      if log:
+        setting, obj, _, trials = units[ui][:4]
+        log(
+          f"{obj}, {_setting_label(setting)}: {len(group)} policies x "
+          f"{len(trials['friction'])} trials, {int(out.steps)} steps in {dt:.2f} s"
+        )
+    runs, records = [], []
+    for ui, (setting, obj, cfg, trials, vk, _) in enumerate(units):
+      parts = by_unit[ui]
       run = _merge(obj, setting, policies, trials, vk, parts, cfg.ctrl_dt)
       runs.append(run)
       records.extend(cell_records(run, grid, policies))
@@ -879,6 +981,7 @@ class Evaluator:
       run_s=run_s,
       programs=len({self._key(*j) for j in all_jobs}),
       compiled=n_compiled,
+      loaded=self.loaded - loaded0,
     )
 
 
@@ -1228,7 +1331,17 @@ def plot_trajectories(
           h2, l2 = ax2.get_legend_handles_labels()
           ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="best")
     fig.suptitle(f"{pol.name}: object position, goal and wrist angle")
-    fig.tight_layout()
+    # Fixed margins in inches: tight_layout measured every text of the twin axes and took
+    # longer than drawing the figure.
+    w_in, h_in = fig.get_size_inches()
+    fig.subplots_adjust(
+      left=0.75 / w_in,
+      right=1 - 0.75 / w_in,
+      bottom=0.55 / h_in,
+      top=1 - 0.65 / h_in,
+      wspace=0.55,
+      hspace=0.6,
+    )
     path = out_dir / f"trajectories_{safe_name(pol.name)}.png"
     fig.savefig(path, dpi=100)
     plt.close(fig)

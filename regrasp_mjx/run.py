@@ -20,7 +20,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from regrasp_mjx import checkpoint, io, training
+from regrasp_mjx import checkpoint, cmdline, io, training
 from regrasp_mjx.config import TrainConfig
 
 CSV_FIELDS = (
@@ -65,9 +65,14 @@ class RunResult:
   env_steps: float
   compile_s: float
   train_s: float
+  """Seconds in the compiled epochs (results on the host)."""
   wall_s: float
   time_to_target_s: float | None
   steps_to_target: float | None
+  eval_s: float = 0.0
+  """Seconds in the evaluations, the epoch-0 one included."""
+  host_s: float = 0.0
+  """Seconds of the host loop's own work: logging, checkpoints, the plot and the export."""
 
 
 def compile_fns(trainer: training.Trainer, state):
@@ -185,6 +190,7 @@ def train(
 ) -> RunResult:
   """Trains ``cfg`` into ``out_dir`` (resuming its newest valid checkpoint when ``resume``)."""
   wall0 = time.perf_counter()
+  preload = cmdline.preload("tensorboardX", "matplotlib.pyplot", "tqdm")
   run_dir = pathlib.Path(out_dir)
   ckpt_dir = run_dir / "checkpoints"
   trainer = training.make_trainer(cfg)  # validates the demonstrations before any compilation
@@ -216,9 +222,12 @@ def train(
     f"compiled in {compile_s:.1f} s ({jax.devices()[0].device_kind}, {len(jax.devices())} device(s))"
   )
   eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
+  eval_s = 0.0
   if start_epoch == 0:
     # Epoch 0: the untrained policy, so every curve starts where learning started.
+    t0 = time.perf_counter()
     em = jax.device_get(evaluate(ts, jax.random.split(eval_key, cfg.seeds)))
+    eval_s += time.perf_counter() - t0
     rows = _scalar_rows(
       0,
       {**em, "env_steps": np.zeros(cfg.seeds)},
@@ -231,6 +240,8 @@ def train(
       },
     )
 
+  host0 = time.perf_counter()
+  preload.join()
   tb = None
   try:
     from tensorboardX import SummaryWriter
@@ -252,6 +263,7 @@ def train(
       dynamic_ncols=True,
     )
   last_eval = [math.nan] * cfg.seeds
+  host_s = time.perf_counter() - host0
   last_save = time.perf_counter()
   time_to_target = steps_to_target = None
   epoch = start_epoch
@@ -268,9 +280,12 @@ def train(
             f"the last good checkpoint is kept in {ckpt_dir}"
           )
       if (epoch + 1) % cfg.eval_every == 0 or epoch + 1 == cfg.epochs:
+        t0 = time.perf_counter()
         em = jax.device_get(evaluate(ts, jax.random.split(eval_key, cfg.seeds)))
+        eval_s += time.perf_counter() - t0
         m.update(em)
         last_eval = [float(x) for x in em["eval/success"]]
+      t0 = time.perf_counter()
       new_rows = _scalar_rows(
         epoch + 1,
         m,
@@ -315,6 +330,7 @@ def train(
           post["train"] = f"{float(np.mean(m['train/success_rate'])):.2f}"
         bar.set_postfix(post)
         bar.update(1)
+      host_s += time.perf_counter() - t0
       if stop:
         break
   finally:
@@ -322,6 +338,7 @@ def train(
       bar.close()
     if tb is not None:
       tb.close()
+  t0 = time.perf_counter()
   _write_csv(run_dir / "metrics.csv", rows)
   if rows:
     _plot(run_dir, rows)
@@ -344,6 +361,8 @@ def train(
     wall_s=time.perf_counter() - wall0,
     time_to_target_s=time_to_target,
     steps_to_target=steps_to_target,
+    eval_s=eval_s,
+    host_s=host_s + time.perf_counter() - t0,
   )
 
 

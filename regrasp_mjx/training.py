@@ -75,6 +75,9 @@ class Trainer:
   init: Any
   epoch: Any
   evaluate: Any
+  rollout: Any = None
+  """``rollout(state, key) -> (env_state, transitions)``: one update's ``unroll_length`` steps
+  of the batch under the current policy (what an update collects; benchmarks time it alone)."""
 
 
 def _expert_arrays(cfg: TrainConfig, obs_size: int):
@@ -393,7 +396,9 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
       "eval/final_error_mm": dist.mean(),
     }
 
-  return Trainer(cfg=cfg, env=env, nets=nets, init=init, epoch=epoch, evaluate=evaluate)
+  return Trainer(
+    cfg=cfg, env=env, nets=nets, init=init, epoch=epoch, evaluate=evaluate, rollout=rollout
+  )
 
 
 def seed_keys(cfg: TrainConfig) -> jax.Array:

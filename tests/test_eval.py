@@ -1,8 +1,8 @@
 """The evaluation sweep (eval.py, regrasp_mjx.evaluation, regrasp_mjx.render) on a tiny grid.
 
 One program (cuboid; a random numpy policy, hold and the expert; mu 0.3 and 0.5 at 150 g; two
-trials per cell) is compiled once for the module, and the command-line test runs the same shapes,
-so the persistent compilation cache serves it. Everything else is host arithmetic or a
+trials per cell) is traced into eval.py's program store and compiled once for the module, and the
+command-line test runs the same shapes, so the store and the persistent compilation cache serve it. Everything else is host arithmetic or a
 subprocess that imports no jax.
 """
 
@@ -64,9 +64,15 @@ def policy_file(tmp_path_factory):
   return _save_random_policy(tmp_path_factory.mktemp("pol") / "rand.npz")
 
 
+def _program_dir() -> pathlib.Path:
+  """eval.py's program store under the session's compilation cache (conftest.py)."""
+  return pathlib.Path(jax.config.jax_compilation_cache_dir) / "regrasp_programs"
+
+
 @pytest.fixture(scope="module")
 def evaluator():
-  return ev.Evaluator()
+  # With eval.py's program store, so the command-line test finds the program traced here.
+  return ev.Evaluator(program_dir=_program_dir())
 
 
 @pytest.fixture(scope="module")
@@ -189,6 +195,25 @@ def test_same_seed_gives_the_same_table(swept, evaluator):
   assert ((np.abs(a["goal_mm"]) >= 30) & (np.abs(a["goal_mm"]) <= 50)).all()
 
 
+def test_program_store_survives_a_corrupt_file(swept, tmp_path):
+  """A stored program is rebuilt untraced; a damaged one is traced again and rewritten. The
+  results never change (XLA's persistent cache serves the compiled program throughout)."""
+
+  def sweep():
+    return ev.Evaluator(program_dir=tmp_path).sweep(swept.policies, ev.Grid(**TINY))
+
+  first = sweep()
+  (stored,) = tmp_path.glob("rollout_*.jaxexport")
+  assert first.loaded == 0 and first.records == swept.records
+  stored.write_bytes(b"not a jax.export program")
+  again = sweep()
+  assert again.loaded == 0 and again.records == swept.records
+  assert stored.read_bytes() != b"not a jax.export program"
+  third = sweep()
+  assert third.loaded == 1 and third.records == swept.records
+  assert [f.name for f in tmp_path.iterdir()] == [stored.name]  # no temporary left behind
+
+
 def test_jnp_policy_matches_the_numpy_runtime(policy_file, tmp_path):
   """The sweep's MLP (zero-padded to a wider policy's width) acts as the deployment runtime."""
   wide = _save_random_policy(tmp_path / "wide.npz", hidden=(32, 24), seed=1)
@@ -212,6 +237,8 @@ def test_cli_evaluates_a_numpy_policy_file(cli, swept, policy_file, tmp_path, ca
   printed = capsys.readouterr().out
   assert rc == 0
   assert "mu 0.5" in printed and "sweep run" in printed and "compile" in printed
+  # The fixture traced the program into the store; the command line rebuilt it untraced.
+  assert "1 of them read from the program store untraced" in printed
   assert "paper BC" in printed  # the random policy claims algo bc: Table 4's 150 g row matches
   assert ev.load_results(out / "results.csv") == swept.records
   for f in ("table.txt", "results.json", "heatmap_rand.png", "trajectories_expert.png"):

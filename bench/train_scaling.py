@@ -1,0 +1,202 @@
+"""Training throughput against environments and seeds, and where an epoch's time goes.
+
+For each (algo, num_envs, seeds) it times three compiled programs over the same control steps
+(``updates_per_epoch x unroll_length`` per epoch) and the same batch (seeds x num_envs):
+
+- ``sim``: the environment alone as training steps it (auto-reset included), random actions;
+- ``rollout``: what the updates collect, policy network and auto-reset included, no learning;
+- ``epoch``: the full training epoch (rollouts, discriminator, GAE, minibatched PPO epochs).
+
+``epoch - rollout`` is what learning costs, ``rollout / epoch`` the share of collecting, and
+``epoch / sim`` throughput is the share of pure simulation speed that training keeps. MJX's
+Newton solver stops when it converges, so a step's cost depends on the state: random actions
+and a policy's can cost differently (an untrained policy acts almost at random). All
+programs are lowered first and compiled concurrently; compile time is reported apart. Each
+program runs once to warm up, then ``--repeats`` times (the table takes the median). Prints a
+table and writes JSON. Settings other than the swept ones are the chosen preset's.
+
+  python bench/train_scaling.py --preset gpu --num-envs 1024 4096 16384 65536 --seeds 1 2 8
+  python bench/train_scaling.py --preset cpu --num-envs 32 64 --seeds 1 2 --repeats 2   # CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import platform
+import statistics
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import jax
+import jax.numpy as jnp
+
+
+def _programs(cfg, profile: bool):
+  """(name, lowered) for the sim, rollout (when profile) and epoch programs of cfg."""
+  from regrasp_mjx import training
+
+  trainer = training.make_trainer(cfg)
+  env, s, n = trainer.env, cfg.seeds, cfg.num_envs
+  steps = cfg.unroll_length * cfg.updates_per_epoch
+  state = jax.jit(jax.vmap(trainer.init))(training.seed_keys(cfg))
+  state = jax.block_until_ready(state)
+
+  def sim(key):
+    # The environment as training steps it (auto-reset included), random actions, no network.
+    b = s * n
+    state = jax.vmap(env.reset)(jax.random.split(key, b))
+
+    def body(st, k):
+      k_act, k_reset = jax.random.split(k)
+      nst = jax.vmap(env.step)(st, jax.random.randint(k_act, (b,), 0, 3))
+      fresh = jax.vmap(env.reset)(jax.random.split(k_reset, b))
+      done = nst.done > 0
+      pick = lambda x, y: jnp.where(done.reshape(done.shape + (1,) * (x.ndim - 1)), x, y)  # noqa: E731
+      nst = nst.replace(
+        pipeline_state=jax.tree.map(pick, fresh.pipeline_state, nst.pipeline_state),
+        obs=pick(fresh.obs, nst.obs),
+      )
+      return nst, nst.reward.mean()
+
+    st, r = jax.lax.scan(body, state, jax.random.split(key, steps))
+    return r.mean() + 0 * st.obs.sum()
+
+  def rollouts(ts):
+    def one(ts, k):
+      env_state, traj = trainer.rollout(ts, k)
+      return ts.replace(env_state=env_state), traj.reward.mean()
+
+    ts, r = jax.lax.scan(one, ts, jax.random.split(ts.key, cfg.updates_per_epoch))
+    return ts, r.mean()
+
+  def epoch(ts):
+    ts, m = trainer.epoch(ts)
+    return ts, m["env_steps"]
+
+  out = [("sim", jax.jit(sim).lower(jax.random.PRNGKey(0)), lambda: (jax.random.PRNGKey(1),))]
+  if profile:
+    low = jax.jit(jax.vmap(rollouts)).lower(state)
+    out.append(("rollout", low, lambda: (state,)))
+  holder = {"ts": jax.tree.map(lambda x: x.copy(), state)}  # the epoch donates its own copy
+
+  def epoch_args():
+    return (holder["ts"],)
+
+  low = jax.jit(jax.vmap(epoch), donate_argnums=0).lower(state)
+  out.append(("epoch", low, epoch_args))
+  return out, holder
+
+
+def main():
+  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  p.add_argument("--preset", default="gpu", choices=["cpu", "gpu"])
+  p.add_argument("--algos", nargs="+", default=["gail"], choices=["gail", "ppo"])
+  p.add_argument("--num-envs", type=int, nargs="+", default=[1024, 4096, 16384, 65536])
+  p.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 8], help="at the preset's envs")
+  p.add_argument("--repeats", type=int, default=3)
+  p.add_argument("--out", type=pathlib.Path, default=None)
+  args = p.parse_args()
+
+  from regrasp_mjx.config import PRESETS
+
+  jobs = []  # (algo, num_envs, seeds, profile)
+  for algo in args.algos:
+    base = PRESETS[args.preset](algo=algo)
+    for n in args.num_envs:
+      jobs.append((algo, n, 1, n == base.num_envs))
+    for s in args.seeds:
+      if s != 1:
+        jobs.append((algo, base.num_envs, s, False))
+  lowered = []
+  t0 = time.perf_counter()
+  for algo, n, s, profile in jobs:
+    cfg = dataclasses.replace(PRESETS[args.preset](algo=algo), num_envs=n, seeds=s)
+    progs, holder = _programs(cfg, profile)
+    for name, low, argf in progs:
+      lowered.append(((algo, n, s), cfg, name, low, argf, holder))
+  lower_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  with ThreadPoolExecutor(min(len(lowered), 16)) as pool:
+    compiled = list(pool.map(lambda x: x[3].compile(), lowered))
+  compile_s = time.perf_counter() - t0
+  print(f"lowered {len(lowered)} programs in {lower_s:.1f} s, compiled them in {compile_s:.1f} s")
+
+  times: dict[tuple, dict[str, float]] = {}
+  for (key, cfg, name, _, argf, holder), fn in zip(lowered, compiled, strict=True):
+    runs = []
+    for r in range(args.repeats + 1):
+      a = argf()
+      t = time.perf_counter()
+      out = fn(*a)
+      jax.block_until_ready(out)
+      dt = time.perf_counter() - t
+      if name == "epoch":
+        holder["ts"] = out[0]
+      if r:
+        runs.append(dt)
+    times.setdefault(key, {"cfg": cfg})[name] = statistics.median(runs)
+
+  rows = []
+  for (algo, n, s), t in times.items():
+    cfg = t["cfg"]
+    env_steps = s * cfg.env_steps_per_epoch
+    row = {
+      "algo": algo,
+      "num_envs": n,
+      "seeds": s,
+      "env_steps_per_epoch": env_steps,
+      "sim_env_steps_per_s": round(env_steps / t["sim"]),
+      "train_env_steps_per_s": round(env_steps / t["epoch"]),
+      "train_over_sim": round(t["sim"] / t["epoch"], 3),
+      "epoch_s": round(t["epoch"], 4),
+      "sim_s": round(t["sim"], 4),
+    }
+    if "rollout" in t:
+      row["rollout_s"] = round(t["rollout"], 4)
+      row["share_rollout"] = round(t["rollout"] / t["epoch"], 3)
+      row["share_learning"] = round((t["epoch"] - t["rollout"]) / t["epoch"], 3)
+      row["random_over_policy_actions"] = round(t["sim"] / t["rollout"], 3)
+    rows.append(row)
+
+  dev = jax.devices()[0]
+  stats = dev.memory_stats() if hasattr(dev, "memory_stats") else None
+  peak = (stats or {}).get("peak_bytes_in_use")
+  hdr = f"{'algo':5} {'envs':>7} {'seeds':>5} {'sim steps/s':>12} {'train steps/s':>14} {'train/sim':>9}"
+  print(hdr)
+  for r in rows:
+    print(
+      f"{r['algo']:5} {r['num_envs']:7d} {r['seeds']:5d} {r['sim_env_steps_per_s']:12,d} "
+      f"{r['train_env_steps_per_s']:14,d} {r['train_over_sim']:9.2f}"
+    )
+  for r in rows:
+    if "rollout_s" in r:
+      print(
+        f"{r['algo']} at {r['num_envs']} envs, one epoch {r['epoch_s'] * 1e3:.1f} ms: rollouts "
+        f"(physics, policy, resets) {r['share_rollout']:.0%}, learning (discriminator, GAE, PPO) "
+        f"{r['share_learning']:.0%}; random-action simulation takes "
+        f"{r['random_over_policy_actions']:.2f}x the rollouts' time"
+      )
+  if peak is not None:
+    print(f"peak device memory {peak / 2**30:.2f} GiB (all programs of this process)")
+  result = {
+    "device": dev.device_kind,
+    "platform": platform.platform(),
+    "jax": jax.__version__,
+    "preset": args.preset,
+    "lower_s": round(lower_s, 1),
+    "compile_s": round(compile_s, 1),
+    "repeats": args.repeats,
+    "peak_bytes_in_use": peak,
+    "rows": rows,
+  }
+  if args.out:
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
+  return result
+
+
+if __name__ == "__main__":
+  main()
