@@ -30,29 +30,29 @@ for job in "$@"; do
       obj=cuboid; [ "$job" = gail_cold_cylinder ] && obj=cylinder
       flags=${XLA_FLAGS:-}; [ "$job" = gail_cold_noautotune ] && flags="$flags --xla_gpu_autotune_level=0"
       t0=$(date +%s.%N)
-      XLA_FLAGS="$flags" python3 train.py --preset gpu --algo gail --target-success 0.95 --no-progress \
+      XLA_FLAGS="$flags" timeout 150 python3 train.py --preset gpu --algo gail --target-success 0.95 --no-progress \
         --object $obj --out "/tmp/run_$job" --cache /tmp/jaxcache_cold_$RANDOM 2>&1 | grep -v warp | tee -a "$out/log.txt"
       python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')" | tee -a "$out/log.txt"
       cp "/tmp/run_$job/metrics.csv" "$out/metrics_$job.csv"; cp "/tmp/run_$job/policy.npz" "$out/policy_$job.npz" ;;
     scaling)
       # Training throughput against envs and seeds, the epoch's split into physics / acting /
       # learning, and PPO at the preset's batch (against Brax PPO's, job brax_ppo).
-      python3 bench/train_scaling.py --preset gpu --algos gail --num-envs ${SCALE_ENVS:-1024 4096 16384 65536} \
+      timeout 480 python3 bench/train_scaling.py --preset gpu --algos gail --num-envs ${SCALE_ENVS:-1024 4096 16384 65536} \
         --seeds 1 2 8 --out "$out/scaling_gail.json" 2>&1 | grep -v warp | tee -a "$out/log.txt"
-      python3 bench/train_scaling.py --preset gpu --algos ppo --num-envs 4096 --seeds 1 \
+      timeout 120 python3 bench/train_scaling.py --preset gpu --algos ppo --num-envs 4096 --seeds 1 \
         --out "$out/scaling_ppo.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
     sim_series)
       python3 bench/sim.py --parallel-compile --steps 50 --batch 1024 2048 4096 8192 16384 32768 65536 131072 262144 524288 1048576 \
         --out "$out/sim_series.json" 2>&1 | grep -v warp | tail -14 | tee -a "$out/log.txt" ;;
     sweep_workers)
       # After evaltable: the same programs from its cache, run one at a time and all at once.
-      python3 bench/sweep.py --policies ${POLICIES:-/tmp/run_gail/policy.npz} --repeats 4 --workers 1 0 \
+      timeout 100 python3 bench/sweep.py --policies ${POLICIES:-/tmp/run_gail/policy.npz} --repeats 4 --workers 1 0 \
         --cache /tmp/jaxcache_eval --out "$out/sweep_workers.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
     evaltable)
       # The default grid (Table 4 + hammer + Table 1 objects, 50 trials) for the GAIL, PPO and BC
       # runs of the jobs above and the expert: a cold invocation, then one served by the cache.
       for i in 1 2; do
-        python3 eval.py ${POLICIES:-/tmp/run_gail/policy.npz /tmp/run_ppo/policy.npz /tmp/run_bc/policy.npz} \
+        timeout 150 python3 eval.py ${POLICIES:-/tmp/run_gail/policy.npz /tmp/run_ppo/policy.npz /tmp/run_bc/policy.npz} \
           --out "$out/eval$i" --cache /tmp/jaxcache_eval 2>&1 | grep -v warp | tee -a "$out/log.txt"
       done ;;
     brax_ppo) timeout 200 python3 bench/brax_ppo.py --randomize --timesteps 30000000 --out "$out/brax_ppo.json" 2>&1 | grep -v warp | tail -25 | tee -a "$out/log.txt" ;;

@@ -138,6 +138,11 @@ def main():
       if r:
         runs.append(dt)
     times.setdefault(key, {"cfg": cfg})[name] = statistics.median(runs)
+    # One line per program as it is measured, so that a run cut short keeps what it measured.
+    steps = key[2] * cfg.env_steps_per_epoch
+    print(
+      f"{key[0]} {key[1]} envs x {key[2]} seeds, {name}: {steps / times[key][name]:,.0f} env steps/s"
+    )
 
   rows = []
   for (algo, n, s), t in times.items():

@@ -1204,8 +1204,19 @@ def safe_name(name: str) -> str:
   return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
 
 
+def _save_figure(fig, path: pathlib.Path) -> pathlib.Path:
+  """Writes a PNG atomically (no partial file under the final name)."""
+  buf = _io.BytesIO()
+  fig.savefig(buf, dpi=100, format="png")
+  return io.atomic_write_bytes(path, buf.getvalue())
+
+
 def plot_heatmaps(result: SweepResult, out_dir: str | pathlib.Path) -> list[pathlib.Path]:
-  """One PNG per policy: success over friction x mass, a panel per object (rows: settings)."""
+  """One PNG per policy: success over friction x mass, a panel per object (rows: settings).
+
+  One figure is laid out once and redrawn per policy with new values: building the axes, not
+  drawing them, was most of the time.
+  """
   import matplotlib
 
   matplotlib.use("Agg")
@@ -1214,7 +1225,6 @@ def plot_heatmaps(result: SweepResult, out_dir: str | pathlib.Path) -> list[path
   out_dir = pathlib.Path(out_dir)
   g = result.grid
   settings = g.settings
-  paths = []
   cell = {
     (
       r["policy"],
@@ -1227,54 +1237,57 @@ def plot_heatmaps(result: SweepResult, out_dir: str | pathlib.Path) -> list[path
     ): r
     for r in result.records
   }
+
+  def values(pol: str, obj: str, st: dict) -> np.ndarray:
+    key = (st["grip_latency_s"], st["obs_noise_mm"], st["obs_delay_steps"])
+    return np.array(
+      [[cell[(pol, obj, mu, m, *key)]["success"] for mu in g.friction] for m in g.mass_g]
+    )
+
+  w_in = max(5.5, 2.8 * len(g.objects) + 1.2)
+  h_in = 2.4 * len(settings) + 0.8
+  fig, axes = plt.subplots(len(settings), len(g.objects), figsize=(w_in, h_in), squeeze=False)
+  panels = []  # (image, texts [mass][mu], object, setting)
+  zero = np.zeros((len(g.mass_g), len(g.friction)))
+  for si, st in enumerate(settings):
+    for oi, obj in enumerate(g.objects):
+      ax = axes[si, oi]
+      im = ax.imshow(zero, vmin=0, vmax=1, cmap="RdYlGn", origin="lower", aspect="auto")
+      texts = [
+        [ax.text(j, i, "", ha="center", va="center", fontsize=8) for j in range(len(g.friction))]
+        for i in range(len(g.mass_g))
+      ]
+      ax.set_xticks(range(len(g.friction)), [f"{x:g}" for x in g.friction])
+      ax.set_yticks(range(len(g.mass_g)), [f"{x:g}" for x in g.mass_g])
+      ax.set_xlabel("friction")
+      if oi == 0:
+        ax.set_ylabel("mass g")
+      title = obj if len(settings) == 1 else f"{obj}\n{_setting_label(st)}"
+      ax.set_title(title, fontsize=8 if len(settings) > 1 else 10)
+      panels.append((im, texts, obj, st))
+  # Fixed margins in inches (a layout engine re-measured every text on every save).
+  top_in = 0.75 if len(settings) == 1 else 0.95
+  fig.subplots_adjust(
+    left=0.75 / w_in,
+    right=1 - 1.25 / w_in,
+    bottom=0.55 / h_in,
+    top=1 - top_in / h_in,
+    wspace=0.35,
+    hspace=0.75 if len(settings) > 1 else 0.3,
+  )
+  cax = fig.add_axes((1 - 1.0 / w_in, 0.55 / h_in, 0.15 / w_in, 1 - (0.55 + top_in) / h_in))
+  fig.colorbar(panels[0][0], cax=cax, label=f"success ({g.criterion})")
+  suptitle = fig.suptitle("", fontsize=10)
+  paths = []
   for pol in result.policies:
-    fig, axes = plt.subplots(
-      len(settings),
-      len(g.objects),
-      figsize=(max(5.5, 2.8 * len(g.objects) + 1.2), 2.4 * len(settings) + 0.8),
-      squeeze=False,
-      layout="constrained",
-    )
-    for si, st in enumerate(settings):
-      for oi, obj in enumerate(g.objects):
-        a = np.array(
-          [
-            [
-              cell[
-                (
-                  pol.name,
-                  obj,
-                  mu,
-                  m,
-                  st["grip_latency_s"],
-                  st["obs_noise_mm"],
-                  st["obs_delay_steps"],
-                )
-              ]["success"]
-              for mu in g.friction
-            ]
-            for m in g.mass_g
-          ]
-        )
-        ax = axes[si, oi]
-        im = ax.imshow(a, vmin=0, vmax=1, cmap="RdYlGn", origin="lower", aspect="auto")
-        for (i, j), v in np.ndenumerate(a):
-          ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=8)
-        ax.set_xticks(range(len(g.friction)), [f"{x:g}" for x in g.friction])
-        ax.set_yticks(range(len(g.mass_g)), [f"{x:g}" for x in g.mass_g])
-        ax.set_xlabel("friction")
-        if oi == 0:
-          ax.set_ylabel("mass g")
-        title = obj if len(settings) == 1 else f"{obj}\n{_setting_label(st)}"
-        ax.set_title(title, fontsize=8 if len(settings) > 1 else 10)
-    fig.colorbar(im, ax=axes, shrink=0.8, label=f"success ({g.criterion})")
-    fig.suptitle(
-      f"{pol.name}: success over friction x mass, {g.trials} trials per cell", fontsize=10
-    )
-    path = out_dir / f"heatmap_{safe_name(pol.name)}.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    paths.append(path)
+    for im, texts, obj, st in panels:
+      a = values(pol.name, obj, st)
+      im.set_data(a)
+      for (i, j), v in np.ndenumerate(a):
+        texts[i][j].set_text(f"{v:.2f}")
+    suptitle.set_text(f"{pol.name}: success over friction x mass, {g.trials} trials per cell")
+    paths.append(_save_figure(fig, out_dir / f"heatmap_{safe_name(pol.name)}.png"))
+  plt.close(fig)
   return paths
 
 
@@ -1292,7 +1305,11 @@ def plot_trajectories(
   result: SweepResult, out_dir: str | pathlib.Path, n: int = 3
 ) -> list[pathlib.Path]:
   """The paper's Fig. 6 d-f per policy: O_p, G_p and W_p against time for a few trials, a row
-  per object (first static setting)."""
+  per object (first static setting).
+
+  Trials are paired across policies (same goals), so one figure is laid out once and redrawn
+  per policy with that policy's curves: building 30 axes per figure was most of the time.
+  """
   import matplotlib
 
   matplotlib.use("Agg")
@@ -1302,50 +1319,57 @@ def plot_trajectories(
   runs = [r for r in result.runs if r.setting == result.grid.settings[0]]
   ks = example_trials(result.grid, n)
   after = result.grid.success_after_grip
+  w_in, h_in = 4.2 * len(ks), 2.6 * len(runs)
+  fig, axes = plt.subplots(len(runs), len(ks), figsize=(w_in, h_in), squeeze=False)
+  panels = []  # (run, k, axes, twin axes, object line, grip line, wrist line, title)
+  for ri, run in enumerate(runs):
+    for ci, k in enumerate(ks):
+      ax = axes[ri, ci]
+      (obj_line,) = ax.plot([], [], label="object O_p")
+      ax.axhline(run.goal_mm[k], color="k", ls="--", lw=1, label="goal G_p")
+      grip_line = ax.axvline(0.0, color="g", ls=":", lw=1, label="grip command")
+      ax.set_ylabel("mm")
+      ax2 = ax.twinx()
+      (wrist_line,) = ax2.plot([], [], color="tab:red", lw=1, label="wrist W_p")
+      ax2.set_ylabel("rad", color="tab:red")
+      title = ax.set_title("", fontsize=9)
+      if ri == len(runs) - 1:
+        ax.set_xlabel("time s")
+      if ri == 0 and ci == 0:
+        h1, l1 = ax.get_legend_handles_labels()
+        h2, l2 = ax2.get_legend_handles_labels()
+        ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="best")
+      panels.append((run, k, ax, ax2, obj_line, grip_line, wrist_line, title))
+  suptitle = fig.suptitle("")
+  # Fixed margins in inches: tight_layout measured every text of the twin axes and took
+  # longer than drawing the figure.
+  fig.subplots_adjust(
+    left=0.75 / w_in,
+    right=1 - 0.75 / w_in,
+    bottom=0.55 / h_in,
+    top=1 - 0.65 / h_in,
+    wspace=0.55,
+    hspace=0.6,
+  )
   paths = []
   for p, pol in enumerate(result.policies):
-    fig, axes = plt.subplots(
-      len(runs), len(ks), figsize=(4.2 * len(ks), 2.6 * len(runs)), squeeze=False
-    )
-    for ri, run in enumerate(runs):
-      for ci, k in enumerate(ks):
-        ax = axes[ri, ci]
-        end = int(run.summary["end_step"][p, k])
-        t = np.arange(end + 1) * run.ctrl_dt
-        ax.plot(t, run.object_mm[: end + 1, p, k], label="object O_p")
-        ax.axhline(run.goal_mm[k], color="k", ls="--", lw=1, label="goal G_p")
-        grip = int(run.summary["grip_step"][p, k])
-        if grip >= 0:
-          ax.axvline(grip * run.ctrl_dt, color="g", ls=":", lw=1, label="grip command")
-        ax.set_ylabel("mm")
-        ax2 = ax.twinx()
-        ax2.plot(t, run.wrist_rad[: end + 1, p, k], color="tab:red", lw=1, label="wrist W_p")
-        ax2.set_ylabel("rad", color="tab:red")
-        won = run.summary["settled_success"][p, k] if after else grip >= 0
-        ok = "success" if won else "fail"
-        ax.set_title(f"{run.object}, mu {run.friction[k]:g}, {run.mass_g[k]:g} g: {ok}", fontsize=9)
-        if ri == len(runs) - 1:
-          ax.set_xlabel("time s")
-        if ri == 0 and ci == 0:
-          h1, l1 = ax.get_legend_handles_labels()
-          h2, l2 = ax2.get_legend_handles_labels()
-          ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="best")
-    fig.suptitle(f"{pol.name}: object position, goal and wrist angle")
-    # Fixed margins in inches: tight_layout measured every text of the twin axes and took
-    # longer than drawing the figure.
-    w_in, h_in = fig.get_size_inches()
-    fig.subplots_adjust(
-      left=0.75 / w_in,
-      right=1 - 0.75 / w_in,
-      bottom=0.55 / h_in,
-      top=1 - 0.65 / h_in,
-      wspace=0.55,
-      hspace=0.6,
-    )
-    path = out_dir / f"trajectories_{safe_name(pol.name)}.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    paths.append(path)
+    for run, k, ax, ax2, obj_line, grip_line, wrist_line, title in panels:
+      end = int(run.summary["end_step"][p, k])
+      t = np.arange(end + 1) * run.ctrl_dt
+      obj_line.set_data(t, run.object_mm[: end + 1, p, k])
+      wrist_line.set_data(t, run.wrist_rad[: end + 1, p, k])
+      grip = int(run.summary["grip_step"][p, k])
+      grip_line.set_xdata([grip * run.ctrl_dt] * 2)
+      grip_line.set_visible(grip >= 0)
+      for a in (ax, ax2):
+        a.relim(visible_only=True)
+        a.autoscale_view()
+      won = run.summary["settled_success"][p, k] if after else grip >= 0
+      ok = "success" if won else "fail"
+      title.set_text(f"{run.object}, mu {run.friction[k]:g}, {run.mass_g[k]:g} g: {ok}")
+    suptitle.set_text(f"{pol.name}: object position, goal and wrist angle")
+    paths.append(_save_figure(fig, out_dir / f"trajectories_{safe_name(pol.name)}.png"))
+  plt.close(fig)
   return paths
 
 
