@@ -13,6 +13,9 @@ hammer's own 255 g is not on it), 50 random goals from |G| in [30, 50] mm per ce
 and each combination of --grip-latency, --obs-noise and --obs-delay (static settings) is one
 compiled program; friction, mass and goals are traced and share it.
 
+The traced programs are kept in CACHE/regrasp_programs (``jax.export``) beside JAX's compilation
+cache (``--cache``), so a second invocation of the same grid shapes neither traces nor compiles.
+
 Writes OUT/table.txt, results.json, results.csv, heatmap_<policy>.png and
 trajectories_<policy>.png (and videos/ with --video) and prints the success table, the compile
 time and the run time. --video N renders N trials per policy (trial j on object j mod the

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # One GPU session: install the carried wheels, then the simulation sweep and the training runs.
-# Usage on the device machine (from the project root, .whl carried):  bash bench/gpu.sh OUTDIR
+# Usage on the device machine (from the project root, .whl carried):  bash bench/gpu.sh OUTDIR JOB...
+# The wheels: `bash ../shared/device/wheels.sh flatbuffers==26.12.11` here first (eval.py's
+# program store needs flatbuffers, not among the GPU machine's listed packages).
 set -uo pipefail
 out=${1:-/tmp/gpu_out}
 mkdir -p "$out"
