@@ -34,6 +34,8 @@ import sys
 import time
 from typing import Any
 
+from regrasp_mjx import cmdline
+
 DEFAULT_CACHE = pathlib.Path.home() / ".cache" / "regrasp_mjx" / "jax"
 GL_ERROR = (
   "--video needs an OpenGL backend: set MUJOCO_GL=egl (GPU) or install libosmesa6 and use "
@@ -46,16 +48,8 @@ _GL_PROBE = (
 )
 
 
-class _Parser(argparse.ArgumentParser):
-  """argparse with its usage errors as one line on stderr and exit status 2."""
-
-  def error(self, message: str):
-    print(f"error: {message}", file=sys.stderr)
-    sys.exit(2)
-
-
 def parse(argv=None) -> argparse.Namespace:
-  p = _Parser(
+  p = cmdline.Parser(
     description=__doc__.split("\n")[0],
     formatter_class=argparse.RawDescriptionHelpFormatter,
     epilog="\n".join(__doc__.split("\n")[2:]),
@@ -196,8 +190,6 @@ def main(argv=None) -> int:
   except ValueError as e:
     print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
     return 2
-
-  from regrasp_mjx import cmdline
 
   if not args.no_plots:
     cmdline.preload("matplotlib.pyplot")  # while the programs load and run

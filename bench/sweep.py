@@ -68,8 +68,8 @@ def main() -> None:
     "--workers",
     type=int,
     nargs="+",
-    default=[0],
-    help="programs run at once (0: the Evaluator's default); several values alternate per repeat",
+    default=[1],
+    help="programs run at once (0: all of them); several values alternate per repeat",
   )
   p.add_argument(
     "--cache",
@@ -106,12 +106,14 @@ def main() -> None:
   for i in range(args.repeats):
     workers = args.workers[i % len(args.workers)]
     t0 = time.perf_counter()
-    res = evaluator.sweep(policies, grid, workers=workers or None)
+    res = evaluator.sweep(
+      policies, grid, workers=workers or len(policies) * len(grid.objects) * len(grid.settings)
+    )
     wall = time.perf_counter() - t0
     env_steps = sum(r.loop_steps * len(r.policies) * len(r.friction) for r in res.runs)
     row = {
       "repeat": i,
-      "workers": workers or "default",
+      "workers": workers or "all",
       "compile_s": round(res.compile_s, 2),
       "run_s": round(res.run_s, 3),
       "sweep_wall_s": round(wall, 2),

@@ -903,13 +903,13 @@ class Evaluator:
     env: EnvConfig | None = None,
     video: int = 0,
     log: Callable[[str], None] | None = None,
-    workers: int | None = None,
+    workers: int = 1,
   ) -> SweepResult:
     """Runs every policy over the grid; ``env`` sets everything the grid does not (episode
     length, settle steps, solver...). ``video`` trials per policy keep their full qpos.
 
-    ``workers``: programs run at once from host threads (None: all of them on a GPU, one at a
-    time on a CPU). ``run_s`` is the wall-clock time of running them all."""
+    ``workers``: programs run at once from host threads (1: one after another; more gained
+    nothing on an H100, BENCHMARKS.md). ``run_s`` is the wall-clock time of running them all."""
     base = env or EnvConfig()
     check_policies(policies, base)
     if grid.goals_mm is not None and max(abs(g) for g in grid.goals_mm) >= base.drop_distance_mm:
@@ -944,11 +944,6 @@ class Evaluator:
       out = jax.device_get(jax.block_until_ready(prog(*args)))
       return out, time.perf_counter() - t0
 
-    if workers is None:
-      # Each rollout is a while loop of small kernels that waits on the host for every
-      # iteration's condition: on a GPU, programs launched from several threads fill each
-      # other's gaps. A CPU's cores are already all in use by one program.
-      workers = 1 if jax.default_backend() == "cpu" else len(flat)
     t0 = time.perf_counter()
     if workers > 1 and len(flat) > 1:
       with ThreadPoolExecutor(min(workers, len(flat))) as pool:
@@ -1214,8 +1209,8 @@ def _save_figure(fig, path: pathlib.Path) -> pathlib.Path:
 def plot_heatmaps(result: SweepResult, out_dir: str | pathlib.Path) -> list[pathlib.Path]:
   """One PNG per policy: success over friction x mass, a panel per object (rows: settings).
 
-  One figure is laid out once and redrawn per policy with new values: building the axes, not
-  drawing them, was most of the time.
+  One figure is laid out once and redrawn per policy with new values (with the fixed margins,
+  this halved the heat maps' time on the CPU).
   """
   import matplotlib
 
@@ -1308,7 +1303,7 @@ def plot_trajectories(
   per object (first static setting).
 
   Trials are paired across policies (same goals), so one figure is laid out once and redrawn
-  per policy with that policy's curves: building 30 axes per figure was most of the time.
+  per policy with that policy's curves, instead of building 30 axes per policy.
   """
   import matplotlib
 

@@ -149,6 +149,8 @@ def _scalar_rows(epoch: int, metrics: dict[str, np.ndarray], seeds: int, extra: 
 
 
 def _plot(run_dir: pathlib.Path, rows: list[dict]) -> None:
+  import io as _io
+
   import matplotlib
 
   matplotlib.use("Agg")
@@ -175,10 +177,10 @@ def _plot(run_dir: pathlib.Path, rows: list[dict]) -> None:
   axes[0].legend(fontsize=7)
   fig.suptitle(run_dir.name)
   fig.tight_layout()
-  tmp = run_dir / ".curves.png.tmp"
-  fig.savefig(tmp, dpi=110, format="png")
+  buf = _io.BytesIO()
+  fig.savefig(buf, dpi=110, format="png")
   plt.close(fig)
-  tmp.replace(run_dir / "curves.png")
+  io.atomic_write_bytes(run_dir / "curves.png", buf.getvalue())
 
 
 def train(

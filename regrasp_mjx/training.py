@@ -75,7 +75,7 @@ class Trainer:
   init: Any
   epoch: Any
   evaluate: Any
-  rollout: Any = None
+  rollout: Any
   """``rollout(state, key) -> (env_state, transitions)``: one update's ``unroll_length`` steps
   of the batch under the current policy (what an update collects; benchmarks time it alone)."""
 
