@@ -14,6 +14,7 @@ import argparse
 import functools
 import json
 import pathlib
+import statistics
 import time
 
 
@@ -27,6 +28,14 @@ def main():
   p.add_argument("--eval-envs", type=int, default=1000)
   p.add_argument("--target", type=float, default=0.95)
   p.add_argument("--randomize", action="store_true", help="mu 0.1-0.5, mass 100-200 g")
+  p.add_argument(
+    "--tilt-shaping", type=float, default=0.0, help="EnvConfig.tilt_shaping (0: paper reward)"
+  )
+  p.add_argument("--shaping-discount", type=float, default=1.0, help="EnvConfig.shaping_discount")
+  p.add_argument("--drop-penalty", type=float, default=None, help="EnvConfig.drop_penalty")
+  p.add_argument("--entropy-cost", type=float, default=0.003)
+  p.add_argument("--learning-rate", type=float, default=3e-4)
+  p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
 
@@ -40,7 +49,10 @@ def main():
   from brax.training.agents.ppo import train as ppo
 
   rand = dict(friction_range=(0.1, 0.5), mass_range_g=(100.0, 200.0)) if args.randomize else {}
-  cfg = EnvConfig(**rand)
+  extra = {} if args.drop_penalty is None else {"drop_penalty": args.drop_penalty}
+  cfg = EnvConfig(
+    **rand, tilt_shaping=args.tilt_shaping, shaping_discount=args.shaping_discount, **extra
+  )
   env = brax_adapter.make_brax_env(cfg)
   t0 = time.perf_counter()
   log = []
@@ -51,6 +63,11 @@ def main():
         "step": int(step),
         "wall_s": time.perf_counter() - t0,
         "eval_success": float(metrics.get("eval/episode_success", float("nan"))),
+        # Brax's own timing of its training epochs (evaluations excluded; the first includes
+        # compiling the training step) and of its evaluations.
+        "training_sps": float(metrics.get("training/sps", float("nan"))),
+        "training_walltime_s": float(metrics.get("training/walltime", float("nan"))),
+        "eval_walltime_s": float(metrics.get("eval/walltime", float("nan"))),
       }
     )
     print(json.dumps(log[-1]), flush=True)
@@ -65,8 +82,8 @@ def main():
     num_minibatches=args.num_minibatches,
     unroll_length=args.unroll_length,
     num_updates_per_batch=2,
-    learning_rate=3e-4,
-    entropy_cost=0.003,
+    learning_rate=args.learning_rate,
+    entropy_cost=args.entropy_cost,
     discounting=0.99,
     gae_lambda=0.95,
     reward_scaling=0.01,
@@ -75,7 +92,7 @@ def main():
     max_grad_norm=0.5,
     num_evals=args.evals,
     num_eval_envs=args.eval_envs,
-    seed=0,
+    seed=args.seed,
     network_factory=functools.partial(
       ppo_networks.make_ppo_networks,
       policy_hidden_layer_sizes=(128, 128),
@@ -93,10 +110,17 @@ def main():
   )
   summary = {
     "device": jax.devices()[0].device_kind,
+    "env": cfg.to_dict(),
+    "entropy_cost": args.entropy_cost,
+    "learning_rate": args.learning_rate,
     "num_envs": args.num_envs,
     "total_s": total,
     "first_eval_s (compile + eval)": first,
     "env_steps_per_s (incl. evals)": steps_s,
+    # Brax's training/sps of each interval after the first (which compiles): evaluations out.
+    "training_sps_median": statistics.median(sps)
+    if (sps := [r["training_sps"] for r in log[2:]])
+    else None,
     "time_to_target_s": hit["wall_s"] if hit else None,
     "steps_to_target": hit["step"] if hit else None,
     "best_eval_success": max(r["eval_success"] for r in log) if log else None,

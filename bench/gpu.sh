@@ -44,8 +44,34 @@ for job in "$@"; do
       timeout 120 python3 bench/train_scaling.py --preset gpu --algos ppo --num-envs 4096 --seeds 1 \
         --out "$out/scaling_ppo.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
     sim_series)
-      python3 bench/sim.py --parallel-compile --steps 50 --batch 1024 2048 4096 8192 16384 32768 65536 131072 262144 524288 1048576 \
-        --out "$out/sim_series.json" 2>&1 | grep -v warp | tail -14 | tee -a "$out/log.txt" ;;
+      timeout ${SIM_S:-400} python3 bench/sim.py --parallel-compile --steps ${SIM_STEPS:-50} --batch 1024 2048 4096 8192 16384 32768 65536 131072 262144 524288 1048576 \
+        --out "$out/sim_series.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
+    ppo_variants)
+      # PPO settings explored side by side (concurrent processes on one GPU: learning curves in
+      # env steps, not throughput), with Brax PPO on the shaped reward beside them.
+      pids=""
+      for v in "sh1000:--env.tilt-shaping 1000" "sh1000_exact:--env.tilt-shaping 1000 --env.shaping-exact" \
+               "sh1000_e01:--env.tilt-shaping 1000 --ppo.entropy-cost 0.01"; do
+        name=${v%%:*}; flags=${v#*:}
+        (timeout ${VARIANT_S:-300} python3 train.py --preset gpu --algo ppo --target-success 0.95 --no-progress \
+          --epochs 120 --eval-every 4 $flags --out "/tmp/run_$name" --cache /tmp/jaxcache 2>&1 | grep -v warp > "$out/ppo_$name.txt";
+         cp "/tmp/run_$name/metrics.csv" "$out/metrics_ppo_$name.csv") &
+        pids="$pids $!"
+      done
+      (timeout ${VARIANT_S:-300} python3 bench/brax_ppo.py --randomize --tilt-shaping 1000 --timesteps 30000000 --evals 15 \
+        --out "$out/brax_ppo_sh1000.json" 2>&1 | grep -v warp | tail -30 > "$out/brax_ppo_sh1000.txt") &
+      wait $pids $!
+      tail -n 4 "$out"/ppo_*.txt "$out/brax_ppo_sh1000.txt" | tee -a "$out/log.txt" ;;
+    ppo_vs_brax)
+      # The PPO comparison, one after the other on the same card: regrasp_mjx PPO to 0.95, then
+      # Brax PPO on the same environment (PPO_ENV: --env.* flags; BRAX_ENV: brax_ppo.py's own).
+      t0=$(date +%s.%N)
+      timeout ${PPO_S:-200} python3 train.py --preset gpu --algo ppo --target-success 0.95 --no-progress \
+        --epochs ${EPOCHS:-200} ${PPO_ENV:-} --out /tmp/run_ppo_final --cache /tmp/jaxcache_ppo_$RANDOM 2>&1 | grep -v warp | tee -a "$out/log.txt"
+      python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')" | tee -a "$out/log.txt"
+      cp /tmp/run_ppo_final/metrics.csv "$out/metrics_ppo_final.csv"
+      timeout ${BRAX_S:-240} python3 bench/brax_ppo.py --randomize ${BRAX_ENV:-} --timesteps ${BRAX_STEPS:-30000000} --evals ${BRAX_EVALS:-20} \
+        --out "$out/brax_ppo_final.json" 2>&1 | grep -v warp | grep -v "^W1214" | tee -a "$out/log.txt" ;;
     sweep_workers)
       # After evaltable: the same programs from its cache, run one at a time and all at once.
       timeout 100 python3 bench/sweep.py --policies ${POLICIES:-/tmp/run_gail/policy.npz} --repeats 4 --workers 1 0 \

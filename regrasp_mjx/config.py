@@ -45,6 +45,22 @@ class EnvConfig:
   """Gamma (dropped) is set when |O_p - G_p| > drop_distance_mm."""
   drop_penalty: float = 10000.0
   """lambda: the reward is -(1 - Gamma)|O_p - G_p| - lambda Gamma, distances in mm."""
+  tilt_shaping: float = 0.0
+  """k (mm per rad) of a potential-based shaping term added to the reward (Ng, Harada and
+  Russell 1999): F = shaping_discount * Phi(s') - Phi(s), Phi = k * W_target * d with d = +1
+  when a positive wrist angle slides the object towards the goal and -1 otherwise. It gives the
+  ~30 tilt steps before the object first moves, which the paper's reward leaves flat, a
+  gradient. 0: the paper's reward."""
+  shaping_discount: float = 1.0
+  """gamma_s of the shaping term. 1 (the default): F = k (Phi(s') - Phi(s)), which to a learner
+  discounting by gamma < 1 is the potential-based term plus a reward of (1 - gamma) k Phi(s') for
+  being tilted towards the goal, one that a learned value function cannot cancel. With gamma_s =
+  gamma the term is potential-based and PPO still settled on holding (BENCHMARKS.md)."""
+  shaping_exact: bool = False
+  """True: Phi = 0 after a termination, which keeps the optimal policy of the paper's reward
+  exactly but pays the whole potential back (-k W, about -300 at mu 0.3) on the success step.
+  False: the terminal state keeps its potential, an end bonus of k * W_target * d (tilted towards
+  the goal) that telescoping leaves in the return."""
   friction_range: tuple[float, float] | None = None
   """Uniform range of the object-palm friction coefficient; None: the object's nominal 0.3."""
   mass_range_g: tuple[float, float] | None = None
@@ -110,6 +126,10 @@ class EnvConfig:
       v = getattr(self, name)
       if not (v >= 0 and math.isfinite(v)):
         raise ValueError(f"{name} must be a finite number >= 0, got {v}")
+    if not (self.tilt_shaping >= 0 and math.isfinite(self.tilt_shaping)):
+      raise ValueError(f"tilt_shaping must be a finite number >= 0, got {self.tilt_shaping}")
+    if not 0 < self.shaping_discount <= 1:
+      raise ValueError(f"shaping_discount must be in (0, 1], got {self.shaping_discount}")
     if not 0 <= self.fault_nan_rate <= 1:
       raise ValueError(f"fault_nan_rate must be in [0, 1], got {self.fault_nan_rate}")
 

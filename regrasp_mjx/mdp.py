@@ -109,11 +109,34 @@ class Outcome(NamedTuple):
   success: Any
 
 
-def outcome(obj_mm, goal_mm, gripped, grip_steps, step, cfg: EnvConfig, xp: Any = np) -> Outcome:
+def shaping_potential(wrist_target, obj_mm, goal_mm, cfg: EnvConfig, xp: Any = np):
+  """Phi = k * W_target * d: positive while the wrist tilts the object's way downhill to the goal.
+
+  A positive wrist angle slides the object towards -y, so d = -sign(G_p - O_p).
+  """
+  toward = xp.where(goal_mm - obj_mm >= 0, -1.0, 1.0)
+  return cfg.tilt_shaping * wrist_target * toward
+
+
+def outcome(
+  obj_mm,
+  goal_mm,
+  gripped,
+  grip_steps,
+  step,
+  cfg: EnvConfig,
+  xp: Any = np,
+  *,
+  prev_obj_mm=0.0,
+  prev_wrist_target=0.0,
+  wrist_target=0.0,
+) -> Outcome:
   """Reward, grip and termination after a control step.
 
   ``step`` counts control steps taken in the episode including this one, ``gripped`` and
-  ``grip_steps`` are the values before it. Reward = -(1 - Gamma)|O_p - G_p| - lambda Gamma.
+  ``grip_steps`` are the values before it. Reward = -(1 - Gamma)|O_p - G_p| - lambda Gamma, plus
+  the shaping term gamma_s Phi(s') - Phi(s) when cfg.tilt_shaping > 0 (the ``prev_*`` and
+  ``wrist_target`` arguments are the state before and after the step; unused otherwise).
   """
   distance = xp.abs(obj_mm - goal_mm)
   dropped = distance > cfg.drop_distance_mm
@@ -131,6 +154,12 @@ def outcome(obj_mm, goal_mm, gripped, grip_steps, step, cfg: EnvConfig, xp: Any 
     terminal = dropped | grip_now
     success = grip_now
   truncated = (step >= cfg.episode_steps) & ~terminal
+  if cfg.tilt_shaping > 0:  # static: the paper's reward holds no shaping ops
+    phi0 = shaping_potential(prev_wrist_target, prev_obj_mm, goal_mm, cfg, xp)
+    phi1 = shaping_potential(wrist_target, obj_mm, goal_mm, cfg, xp)
+    if cfg.shaping_exact:
+      phi1 = xp.where(terminal, 0.0, phi1)
+    reward = reward + cfg.shaping_discount * phi1 - phi0
   return Outcome(
     distance, dropped, grip_now, now_gripped, grip_steps, reward, terminal, truncated, success
   )

@@ -107,6 +107,7 @@ class RegraspSim:
   def step(self, action: int | None) -> StepResult:
     """One control step; ``action`` None keeps the wrist target (set_wrist_target callers)."""
     cfg, ids, m, d = self.cfg, self.ids, self.m, self.d
+    prev_target, prev_obj_mm = self.wrist_target, self.object_mm
     if not self.gripped and action is not None:
       if int(action) not in (0, 1, 2):
         raise ValueError(f"action must be 0, 1 or 2, got {action!r}")
@@ -125,6 +126,9 @@ class RegraspSim:
       self.grip_steps,
       self.step_count,
       cfg,
+      prev_obj_mm=prev_obj_mm,
+      prev_wrist_target=prev_target,
+      wrist_target=self.wrist_target,
     )
     if out.grip_now:
       self.grip_pos_mm = obj_mm

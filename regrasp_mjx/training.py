@@ -353,7 +353,9 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     sums = {k: v.sum() for k, v in m.items() if k.startswith("train/")}
     means = {k: v.mean() for k, v in m.items() if not k.startswith("train/")}
     if sums:
-      sums["train/success_rate"] = sums["train/successes"] / jnp.maximum(sums["train/episodes"], 1)
+      ended = jnp.maximum(sums["train/episodes"], 1)
+      sums["train/success_rate"] = sums["train/successes"] / ended
+      sums["train/drop_rate"] = sums["train/drops"] / ended
     return ts, {**sums, **means, "env_steps": ts.env_steps, "episodes": ts.episodes}
 
   # ----------------------------------------------------------------------------------- evaluate

@@ -124,3 +124,27 @@ def test_brax_state_interface(cuboid_env):
   assert float(state2.pipeline_state.wrist_target) == pytest.approx(0.01)
   with pytest.raises(ValueError, match="unknown EnvConfig fields"):
     EnvConfig.from_dict({**dataclasses.asdict(EnvConfig()), "bogus": 1})
+
+
+def test_tilt_shaping_in_mjx_and_the_twin():
+  # k (Phi(s') - Phi(s)) with Phi = k W_target d: +k * 0.01 for each step towards the goal
+  # (+40 mm: action 2), -k * 0.01 back. The object sticks at these angles (mu 0.3), so d stays.
+  from regrasp_mjx.sim import RegraspSim
+
+  cfg = EnvConfig(tilt_shaping=1000.0)
+  env = RegraspEnv(cfg)
+  actions = [2] * 8 + [1] * 3 + [0] * 2
+  expect = [10.0] * 8 + [-10.0] * 3 + [0.0] * 2
+  task = env.reset_task(jax.random.PRNGKey(0), friction=0.3, mass_g=156.0, goal_mm=40.0)
+  step = jax.jit(env.step_task)
+  twin = RegraspSim(cfg)
+  twin.reset(goal_mm=40.0, friction=0.3, mass_g=156.0)
+  got_mjx, got_twin = [], []
+  for a in actions:
+    task, reward, _, metrics = step(task, jnp.int32(a))
+    got_mjx.append(float(metrics["reward/shaping"]))
+    np.testing.assert_allclose(float(reward), metrics["reward/distance"] + got_mjx[-1], atol=1e-3)
+    r = twin.step(a)
+    got_twin.append(r.reward + r.distance_mm)
+  np.testing.assert_allclose(got_mjx, expect, atol=1e-3)
+  np.testing.assert_allclose(got_twin, expect, atol=1e-4)

@@ -44,6 +44,42 @@ def test_settle_mode_judges_after_the_grip():
   assert o.terminal and not o.success
 
 
+def _shaped_episode(cfg, wrists, objs, goal=40.0):
+  """Per-step (paper reward, shaped reward, terminal) along a hand-made trajectory."""
+  rows = []
+  for t in range(1, len(wrists)):
+    kw = dict(prev_obj_mm=objs[t - 1], prev_wrist_target=wrists[t - 1], wrist_target=wrists[t])
+    paper = _out(objs[t], goal, step=t)
+    shaped = mdp.outcome(np.float64(objs[t]), goal, np.bool_(False), 0, t, cfg, **kw)
+    rows.append((float(paper.reward), float(shaped.reward), bool(shaped.terminal)))
+  return rows
+
+
+def test_tilt_shaping_is_potential_based():
+  cfg = dataclasses.replace(CFG, tilt_shaping=1000.0, shaping_discount=0.9, shaping_exact=True)
+  # Goal at +40 mm: a negative wrist angle slides the object towards +y, i.e. towards it.
+  rows = _shaped_episode(cfg, [0.0, -0.01], [0.0, 0.0])
+  assert rows[0][1] - rows[0][0] == pytest.approx(0.9 * 1000.0 * 0.01)
+  rows = _shaped_episode(cfg, [0.0, 0.01], [0.0, 0.0])
+  assert rows[0][1] - rows[0][0] == pytest.approx(-0.9 * 1000.0 * 0.01)
+  # Tilt 35 steps towards the goal, slide into the grip window: the discounted shaping terms
+  # telescope to -Phi(s_0) = 0 because the terminal state's potential is 0.
+  wrists = [-0.01 * min(t, 35) for t in range(51)]
+  objs = [0.0] * 36 + [2.0 * t for t in range(1, 16)]
+  rows = _shaped_episode(cfg, wrists, objs)
+  assert rows[-1][2] and not any(r[2] for r in rows[:-1]), "one termination, at the end"
+  total = sum(0.9**t * (shaped - paper) for t, (paper, shaped, _) in enumerate(rows))
+  assert abs(sum(s - p for p, s, _ in rows[:-1])) > 10.0, "the shaping must act on the way"
+  assert total == pytest.approx(0.0, abs=1e-6)
+  # Not exact (the default): the terminal state keeps its potential, 0.35 rad towards the goal.
+  rows = _shaped_episode(dataclasses.replace(cfg, shaping_exact=False), wrists, objs)
+  total = sum(0.9**t * (shaped - paper) for t, (paper, shaped, _) in enumerate(rows))
+  assert total == pytest.approx(0.9**50 * 1000.0 * 0.35, rel=1e-6)
+  # Off (the default): the paper's reward whatever the wrist does.
+  rows = _shaped_episode(CFG, [0.0, -0.3], [0.0, 1.0])
+  assert rows[0][0] == rows[0][1]
+
+
 def test_truncation_at_episode_end():
   o = _out(0.0, 40.0, step=CFG.episode_steps)
   assert o.truncated and not o.terminal
@@ -95,6 +131,8 @@ def test_finger_ramp():
     ({"episode_steps": 0}, "episode_steps"),
     ({"obs_delay_steps": -1}, "obs_delay_steps"),
     ({"grip_close_s": float("nan")}, "grip_close_s"),
+    ({"tilt_shaping": -1.0}, "tilt_shaping"),
+    ({"shaping_discount": 0.0}, "shaping_discount"),
   ],
 )
 def test_config_rejects_bad_values(kwargs, msg):
