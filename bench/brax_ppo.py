@@ -23,6 +23,7 @@ def main():
   p.add_argument("--num-envs", type=int, default=4096)
   p.add_argument("--unroll-length", type=int, default=32)
   p.add_argument("--num-minibatches", type=int, default=8)
+  p.add_argument("--update-epochs", type=int, default=2, help="passes over each batch")
   p.add_argument("--timesteps", type=int, default=20_000_000)
   p.add_argument("--evals", type=int, default=20)
   p.add_argument("--eval-envs", type=int, default=1000)
@@ -81,7 +82,7 @@ def main():
     batch_size=batch // args.unroll_length * 1,
     num_minibatches=args.num_minibatches,
     unroll_length=args.unroll_length,
-    num_updates_per_batch=2,
+    num_updates_per_batch=args.update_epochs,
     learning_rate=args.learning_rate,
     entropy_cost=args.entropy_cost,
     discounting=0.99,

@@ -50,15 +50,17 @@ for job in "$@"; do
       # PPO settings explored side by side (concurrent processes on one GPU: learning curves in
       # env steps, not throughput), with Brax PPO on the shaped reward beside them.
       pids=""
-      for v in "sh1000:--env.tilt-shaping 1000" "sh1000_exact:--env.tilt-shaping 1000 --env.shaping-exact" \
-               "sh1000_e01:--env.tilt-shaping 1000 --ppo.entropy-cost 0.01"; do
+      # As run on 2026-12-14 (BENCHMARKS.md): the discounted (gamma_s 0.99) forms, which failed.
+      for v in "sh1000:--env.tilt-shaping 1000 --env.shaping-discount 0.99" \
+               "sh1000_exact:--env.tilt-shaping 1000 --env.shaping-discount 0.99 --env.shaping-exact" \
+               "sh1000_e01:--env.tilt-shaping 1000 --env.shaping-discount 0.99 --ppo.entropy-cost 0.01"; do
         name=${v%%:*}; flags=${v#*:}
         (timeout ${VARIANT_S:-300} python3 train.py --preset gpu --algo ppo --target-success 0.95 --no-progress \
           --epochs 120 --eval-every 4 $flags --out "/tmp/run_$name" --cache /tmp/jaxcache 2>&1 | grep -v warp > "$out/ppo_$name.txt";
          cp "/tmp/run_$name/metrics.csv" "$out/metrics_ppo_$name.csv") &
         pids="$pids $!"
       done
-      (timeout ${VARIANT_S:-300} python3 bench/brax_ppo.py --randomize --tilt-shaping 1000 --timesteps 30000000 --evals 15 \
+      (timeout ${VARIANT_S:-300} python3 bench/brax_ppo.py --randomize --tilt-shaping 1000 --shaping-discount 0.99 --timesteps 30000000 --evals 15 \
         --out "$out/brax_ppo_sh1000.json" 2>&1 | grep -v warp | tail -30 > "$out/brax_ppo_sh1000.txt") &
       wait $pids $!
       tail -n 4 "$out"/ppo_*.txt "$out/brax_ppo_sh1000.txt" | tee -a "$out/log.txt" ;;
@@ -67,11 +69,11 @@ for job in "$@"; do
       # Brax PPO on the same environment (PPO_ENV: --env.* flags; BRAX_ENV: brax_ppo.py's own).
       t0=$(date +%s.%N)
       timeout ${PPO_S:-200} python3 train.py --preset gpu --algo ppo --target-success 0.95 --no-progress \
-        --epochs ${EPOCHS:-200} ${PPO_ENV:-} --out /tmp/run_ppo_final --cache /tmp/jaxcache_ppo_$RANDOM 2>&1 | grep -v warp | tee -a "$out/log.txt"
+        --epochs ${EPOCHS:-200} ${PPO_ENV:-} --out /tmp/run_ppo_final --cache /tmp/jaxcache_ppo_$RANDOM 2>&1 | grep --line-buffered -v warp | tee -a "$out/log.txt"
       python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')" | tee -a "$out/log.txt"
       cp /tmp/run_ppo_final/metrics.csv "$out/metrics_ppo_final.csv"
       timeout ${BRAX_S:-240} python3 bench/brax_ppo.py --randomize ${BRAX_ENV:-} --timesteps ${BRAX_STEPS:-30000000} --evals ${BRAX_EVALS:-20} \
-        --out "$out/brax_ppo_final.json" 2>&1 | grep -v warp | grep -v "^W1214" | tee -a "$out/log.txt" ;;
+        --out "$out/brax_ppo_final.json" 2>&1 | grep --line-buffered -v warp | grep --line-buffered -v "^W1214" | tee -a "$out/log.txt" ;;
     sweep_workers)
       # After evaltable: the same programs from its cache, run one at a time and all at once.
       timeout 100 python3 bench/sweep.py --policies ${POLICIES:-/tmp/run_gail/policy.npz} --repeats 4 --workers 1 0 \
