@@ -195,14 +195,12 @@ def main(argv=None) -> int:
     cmdline.preload("matplotlib.pyplot")  # while the programs load and run
   import jax
 
-  args.cache.mkdir(parents=True, exist_ok=True)
-  jax.config.update("jax_compilation_cache_dir", str(args.cache))
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+  cmdline.use_compilation_cache(args.cache)
   from regrasp_mjx import evaluation as ev
 
   try:
     policies = ev.load_policies(args.policies)
-    evaluator = ev.Evaluator(program_dir=args.cache / "regrasp_programs")
+    evaluator = ev.Evaluator(program_dir=ev.program_store(args.cache))
     result = evaluator.sweep(policies, grid, env_cfg, video=args.video, log=print)
   except ValueError as e:
     print(f"error: {' '.join(str(e).split())}", file=sys.stderr)

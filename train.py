@@ -125,9 +125,7 @@ def main(argv=None) -> int:
 
   import jax
 
-  args.cache.mkdir(parents=True, exist_ok=True)
-  jax.config.update("jax_compilation_cache_dir", str(args.cache))
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+  cmdline.use_compilation_cache(args.cache)
   from regrasp_mjx import run
 
   try:

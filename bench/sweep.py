@@ -55,6 +55,7 @@ def random_policies(n: int = 3, hidden: int = 128) -> list:
 
 
 def main() -> None:
+  from regrasp_mjx import cmdline
   from regrasp_mjx import evaluation as ev
 
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -92,9 +93,8 @@ def main() -> None:
     policies = ev.load_policies(args.policies)
   program_dir = None
   if args.cache is not None:
-    jax.config.update("jax_compilation_cache_dir", str(args.cache))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    program_dir = args.cache / "regrasp_programs"
+    cmdline.use_compilation_cache(args.cache)
+    program_dir = ev.program_store(args.cache)
   evaluator = ev.Evaluator(program_dir=program_dir)
   device = jax.devices()[0]
   n_trials = len(policies) * len(grid.objects) * grid.cells_per_object * grid.trials

@@ -3,13 +3,15 @@
 argparse's own errors (an unknown flag, an invalid choice, a missing argument) print a usage
 block first, which for ``train.py`` runs to a hundred lines; ``Parser`` prints only the error
 line, as the commands do for the errors they find themselves. Standard library only, so the
-deployment package uses it too. ``preload`` is the commands' other start-up helper.
+deployment package uses it too. ``preload`` and ``use_compilation_cache`` are the
+commands' other start-up helpers.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import pathlib
 import sys
 import threading
 
@@ -20,6 +22,16 @@ class Parser(argparse.ArgumentParser):
   def error(self, message: str):
     print(f"error: {' '.join(message.split())}", file=sys.stderr)
     sys.exit(2)
+
+
+def use_compilation_cache(path: pathlib.Path) -> None:
+  """Points JAX's persistent compilation cache at ``path`` (created), for programs that took
+  over a second to compile. jax is imported here, not at module level (see above)."""
+  import jax
+
+  path.mkdir(parents=True, exist_ok=True)
+  jax.config.update("jax_compilation_cache_dir", str(path))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def preload(*modules: str) -> threading.Thread:

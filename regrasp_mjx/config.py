@@ -58,9 +58,9 @@ class EnvConfig:
   gamma the term is potential-based and PPO still settled on holding (BENCHMARKS.md)."""
   shaping_exact: bool = False
   """True: Phi = 0 after a termination, which keeps the optimal policy of the paper's reward
-  exactly but pays the whole potential back (-k W, about -300 at mu 0.3) on the success step.
-  False: the terminal state keeps its potential, an end bonus of k * W_target * d (tilted towards
-  the goal) that telescoping leaves in the return."""
+  exactly but pays the whole potential back on the success step (-k |W_target|: -470 at k = 1000
+  for a policy that tilts until the grip at mu 0.3, on the C twin). False: the terminal state
+  keeps its potential, an end bonus of k * W_target * d that telescoping leaves in the return."""
   friction_range: tuple[float, float] | None = None
   """Uniform range of the object-palm friction coefficient; None: the object's nominal 0.3."""
   mass_range_g: tuple[float, float] | None = None

@@ -190,7 +190,6 @@ class RegraspEnv(Env):
     meas = jnp.concatenate([task.meas[1:], meas_now[None]], axis=0)
     obj_mm = jnp.where(finite, data.qpos[ids.object_y_qpos] * 1000.0, 0.0)
     step = task.step + 1
-    prev_obj_mm = task.data.qpos[ids.object_y_qpos] * 1000.0
     out = mdp.outcome(
       obj_mm,
       task.goal_mm,
@@ -199,7 +198,7 @@ class RegraspEnv(Env):
       step,
       cfg,
       jnp,
-      prev_obj_mm=prev_obj_mm,
+      prev_obj_mm=self.object_mm(task),
       prev_wrist_target=task.wrist_target,
       wrist_target=target,
     )
@@ -231,9 +230,7 @@ class RegraspEnv(Env):
       "overshoot_mm": jnp.where(task.gripped, jnp.abs(obj_mm - grip_pos), 0.0),
       "reward/distance": jnp.where(finite, -(1.0 - drop) * out.distance_mm, 0.0),
       "reward/drop": -cfg.drop_penalty * drop,
-      "reward/shaping": jnp.where(
-        finite, out.reward + (1.0 - drop) * out.distance_mm + cfg.drop_penalty * drop, 0.0
-      ),
+      "reward/shaping": jnp.where(finite, out.shaping, 0.0),
     }
     return task, reward, done.astype(jnp.float32), metrics
 

@@ -595,6 +595,11 @@ def make_rollout(env, paper_steps: int) -> Callable[..., RolloutOutput]:
 
 
 # ------------------------------------------------------------------------ the program store
+def program_store(cache: str | pathlib.Path) -> pathlib.Path:
+  """eval.py's program store: the folder beside JAX's compilation cache ``cache``."""
+  return pathlib.Path(cache) / "regrasp_programs"
+
+
 @functools.cache
 def _register_export_types() -> None:
   """Lets ``jax.export`` serialize the rollout's argument and result trees."""

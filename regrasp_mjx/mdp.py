@@ -107,6 +107,8 @@ class Outcome(NamedTuple):
   terminal: Any
   truncated: Any
   success: Any
+  shaping: Any
+  """The tilt-shaping part of ``reward`` (0 when cfg.tilt_shaping is 0)."""
 
 
 def shaping_potential(wrist_target, obj_mm, goal_mm, cfg: EnvConfig, xp: Any = np):
@@ -154,14 +156,24 @@ def outcome(
     terminal = dropped | grip_now
     success = grip_now
   truncated = (step >= cfg.episode_steps) & ~terminal
+  shaping = 0.0
   if cfg.tilt_shaping > 0:  # static: the paper's reward holds no shaping ops
     phi0 = shaping_potential(prev_wrist_target, prev_obj_mm, goal_mm, cfg, xp)
     phi1 = shaping_potential(wrist_target, obj_mm, goal_mm, cfg, xp)
     if cfg.shaping_exact:
       phi1 = xp.where(terminal, 0.0, phi1)
-    reward = reward + cfg.shaping_discount * phi1 - phi0
+    shaping = cfg.shaping_discount * phi1 - phi0
   return Outcome(
-    distance, dropped, grip_now, now_gripped, grip_steps, reward, terminal, truncated, success
+    distance,
+    dropped,
+    grip_now,
+    now_gripped,
+    grip_steps,
+    reward + shaping,
+    terminal,
+    truncated,
+    success,
+    shaping,
   )
 
 

@@ -66,7 +66,7 @@ def policy_file(tmp_path_factory):
 
 def _program_dir() -> pathlib.Path:
   """eval.py's program store under the session's compilation cache (conftest.py)."""
-  return pathlib.Path(jax.config.jax_compilation_cache_dir) / "regrasp_programs"
+  return ev.program_store(jax.config.jax_compilation_cache_dir)
 
 
 @pytest.fixture(scope="module")
