@@ -72,6 +72,11 @@ def main():
       }
     )
     print(json.dumps(log[-1]), flush=True)
+    if args.out:  # the log so far, so that a run stopped by a timeout keeps what it measured
+      args.out.parent.mkdir(parents=True, exist_ok=True)
+      tmp = args.out.with_suffix(".partial")
+      tmp.write_text(json.dumps({"summary": None, "log": log}, indent=1))
+      tmp.replace(args.out)
 
   batch = args.num_envs * args.unroll_length // args.num_minibatches
   ppo.train(

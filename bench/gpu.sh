@@ -74,6 +74,24 @@ for job in "$@"; do
       cp /tmp/run_ppo_final/metrics.csv "$out/metrics_ppo_final.csv"
       timeout ${BRAX_S:-240} python3 bench/brax_ppo.py --randomize ${BRAX_ENV:-} --timesteps ${BRAX_STEPS:-30000000} --evals ${BRAX_EVALS:-20} \
         --out "$out/brax_ppo_final.json" 2>&1 | grep --line-buffered -v warp | grep --line-buffered -v "^W1214" | tee -a "$out/log.txt" ;;
+    ppo_race)
+      # regrasp_mjx PPO and Brax PPO over the same env steps (RACE_EPOCHS epochs of 4,096 x 32 x 2;
+      # Brax evaluates as often, every 2 epochs), one after the other, on PPO_ENV / BRAX_ENV.
+      epochs=${RACE_EPOCHS:-40}
+      t0=$(date +%s.%N)
+      timeout ${PPO_S:-170} python3 train.py --preset gpu --algo ppo --no-progress --epochs $epochs ${PPO_ENV:-} \
+        --out /tmp/run_ppo_race --cache /tmp/jaxcache_race_$RANDOM 2>&1 | grep --line-buffered -v warp > "$out/ppo_race.txt"
+      python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')" | tee -a "$out/ppo_race.txt"
+      tail -n 12 "$out/ppo_race.txt" | tee -a "$out/log.txt"
+      cp /tmp/run_ppo_race/metrics.csv "$out/metrics_ppo_race.csv"
+      timeout ${BRAX_S:-220} python3 bench/brax_ppo.py --randomize ${BRAX_ENV:-} --timesteps $((epochs * 262144)) \
+        --evals $((epochs / 2 + 1)) --out "$out/brax_ppo_race.json" 2>&1 | grep --line-buffered -v warp | grep -v "^W1" > "$out/brax_race.txt"
+      tail -n 5 "$out/brax_race.txt" | tee -a "$out/log.txt"
+      python3 bench/ppo_race.py --run /tmp/run_ppo_race --brax "$out/brax_ppo_race.json" --out "$out/ppo_race.json" 2>&1 | tee -a "$out/log.txt" ;;
+    profile)
+      # Where the epoch's device time goes (jax.profiler trace, attributed by named scope).
+      timeout ${PROFILE_S:-150} python3 bench/profile_epoch.py --preset gpu --algo gail ppo --epochs 3 \
+        --out "$out/profile_gpu.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
     sweep_workers)
       # After evaltable: the same programs from its cache, run one at a time and all at once.
       timeout 100 python3 bench/sweep.py --policies ${POLICIES:-/tmp/run_gail/policy.npz} --repeats 4 --workers 1 0 \

@@ -182,7 +182,8 @@ class RegraspEnv(Env):
       fault = jax.random.uniform(jax.random.fold_in(task.key, 1)) < cfg.fault_nan_rate
       nan = lambda x: jnp.where(fault, jnp.nan, x)  # noqa: E731
       data = data.replace(qpos=nan(data.qpos), qvel=nan(data.qvel))
-    data = jax.lax.fori_loop(0, cfg.n_substeps, lambda _, d: mjx.step(mx, d), data)
+    with jax.named_scope("physics"):  # bench/profile_epoch.py attributes device time by scope
+      data = jax.lax.fori_loop(0, cfg.n_substeps, lambda _, d: mjx.step(mx, d), data)
 
     finite = jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
     key, k_noise = jax.random.split(task.key)

@@ -156,12 +156,15 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
       env_state = carry
       k_act, k_reset = jax.random.split(k)
       obs = env_state.obs
-      logits = nets.policy.apply(ts.policy_params, nets_lib.normalize(nets, ts.normalizer, obs))
-      action = jax.random.categorical(k_act, logits).astype(jnp.int32)
-      log_prob = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
-      new_state, stepped = jax.vmap(env_step_autoreset)(
-        env_state, action, jax.random.split(k_reset, cfg.num_envs)
-      )
+      # Named scopes label the device time of each part for bench/profile_epoch.py.
+      with jax.named_scope("policy"):
+        logits = nets.policy.apply(ts.policy_params, nets_lib.normalize(nets, ts.normalizer, obs))
+        action = jax.random.categorical(k_act, logits).astype(jnp.int32)
+        log_prob = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
+      with jax.named_scope("env"):
+        new_state, stepped = jax.vmap(env_step_autoreset)(
+          env_state, action, jax.random.split(k_reset, cfg.num_envs)
+        )
       trunc = stepped.info["truncation"]
       done = stepped.done
       tr = Transition(
@@ -238,7 +241,8 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     terminal = traj.terminal
     metrics = {}
     if cfg.algo == "gail":
-      d_logit = disc_logits(ts.disc_params, ts.normalizer, traj.obs, traj.action)
+      with jax.named_scope("discriminator"):
+        d_logit = disc_logits(ts.disc_params, ts.normalizer, traj.obs, traj.action)
       g_r = losses.gail_reward(d_logit)
       rewards = g_r + gcfg.env_reward_weight * env_r
       metrics["reward/gail"] = g_r.mean()
@@ -299,12 +303,14 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     ts = ts.replace(env_state=env_state, key=key)
     metrics = {}
     if cfg.algo == "gail":
-      ts, metrics = disc_update(ts, traj)
-    ts, m = ppo_update(ts, traj, k_ppo)
-    metrics.update(m)
-    # The normalizer follows the policy's observations after the update, so the ratios of this
-    # update were computed under the normalizer the rollout used.
-    ts = ts.replace(normalizer=running_statistics.update(ts.normalizer, traj.obs))
+      with jax.named_scope("discriminator"):
+        ts, metrics = disc_update(ts, traj)
+    with jax.named_scope("learning"):
+      ts, m = ppo_update(ts, traj, k_ppo)
+      metrics.update(m)
+      # The normalizer follows the policy's observations after the update, so the ratios of
+      # this update were computed under the normalizer the rollout used.
+      ts = ts.replace(normalizer=running_statistics.update(ts.normalizer, traj.obs))
     ended = traj.done.sum()
     metrics.update(
       {
