@@ -39,13 +39,14 @@ for job in "$@"; do
     scaling)
       # Training throughput against envs and seeds, the epoch's split into physics / acting /
       # learning, and PPO at the preset's batch (against Brax PPO's, job brax_ppo).
-      timeout 480 python3 bench/train_scaling.py --preset gpu --algos gail --num-envs ${SCALE_ENVS:-1024 4096 16384 65536} \
-        --seeds 1 2 8 --out "$out/scaling_gail.json" 2>&1 | grep -v warp | tee -a "$out/log.txt"
+      timeout ${SCALE_S:-480} python3 bench/train_scaling.py --preset gpu --algos gail --num-envs ${SCALE_ENVS:-1024 4096 16384 65536} \
+        --seeds 1 2 8 --out "$out/scaling_gail.json" 2>&1 | grep --line-buffered -v warp | tee -a "$out/log.txt" ;;
+    scaling_ppo)
       timeout 120 python3 bench/train_scaling.py --preset gpu --algos ppo --num-envs 4096 --seeds 1 \
         --out "$out/scaling_ppo.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
     sim_series)
       timeout ${SIM_S:-400} python3 bench/sim.py --parallel-compile --steps ${SIM_STEPS:-50} --batch 1024 2048 4096 8192 16384 32768 65536 131072 262144 524288 1048576 \
-        --out "$out/sim_series.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
+        --out "$out/sim_series.json" 2>&1 | grep --line-buffered -v warp | tee -a "$out/log.txt" ;;
     ppo_variants)
       # PPO settings explored side by side (concurrent processes on one GPU: learning curves in
       # env steps, not throughput), with Brax PPO on the shaped reward beside them.
@@ -90,7 +91,9 @@ for job in "$@"; do
       python3 bench/ppo_race.py --run /tmp/run_ppo_race --brax "$out/brax_ppo_race.json" --out "$out/ppo_race.json" 2>&1 | tee -a "$out/log.txt" ;;
     profile)
       # Where the epoch's device time goes (jax.profiler trace, attributed by named scope).
-      timeout ${PROFILE_S:-150} python3 bench/profile_epoch.py --preset gpu --algo gail ppo --epochs 3 \
+      # Command buffers (CUDA graphs) hide their kernels from the trace: off while profiling.
+      XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" \
+        timeout ${PROFILE_S:-150} python3 bench/profile_epoch.py --preset gpu --algo gail ppo --epochs 3 \
         --out "$out/profile_gpu.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
     sweep_workers)
       # After evaltable: the same programs from its cache, run one at a time and all at once.

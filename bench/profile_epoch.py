@@ -162,6 +162,9 @@ def main():
     module = re.match(r"HloModule (\S+?),", text).group(1)
     scopes = op_scopes(text)
     ts, _ = jax.block_until_ready(compiled(ts))  # warm-up
+    t0 = time.perf_counter()
+    ts, _ = jax.block_until_ready(compiled(ts))  # untraced, to show what tracing costs
+    untraced_ms = (time.perf_counter() - t0) * 1e3
     with tempfile.TemporaryDirectory() as d:
       with jax.profiler.trace(d):
         t0 = time.perf_counter()
@@ -186,6 +189,7 @@ def main():
       "epochs": args.epochs,
       "compile_s": round(compile_s, 1),
       "epoch_ms": round(wall_ns / args.epochs / 1e6, 1),
+      "epoch_ms_untraced": round(untraced_ms, 1),
       "env_steps_per_s": round(cfg.env_steps_per_epoch * args.epochs / (wall_ns / 1e9)),
       "op_ms_per_epoch": {k: round(v / args.epochs / 1e6, 2) for k, v in sorted(per.items())},
       # Shares of the wall-clock: each scope's op time (exclusive; on a CPU ops of several
@@ -198,13 +202,18 @@ def main():
     results.append(row)
     print(json.dumps(row), flush=True)
 
-  print(f"\n{'algo':5} {'envs':>6} {'epoch ms':>9}  share of op time (and of wall-clock)  idle")
+  print(
+    f"\n{'algo':5} {'envs':>6} {'epoch ms':>9} {'untraced':>9}  share of op time (of wall)  idle"
+  )
   for r in results:
     parts = ", ".join(
       f"{k} {v:.0%} ({r['share_of_wall'][k]:.0%})"
       for k, v in sorted(r["share_of_op_time"].items(), key=lambda kv: -kv[1])
     )
-    print(f"{r['algo']:5} {r['num_envs']:6d} {r['epoch_ms']:9.1f}  {parts}  {r['idle_share']:.0%}")
+    print(
+      f"{r['algo']:5} {r['num_envs']:6d} {r['epoch_ms']:9.1f} {r['epoch_ms_untraced']:9.1f}  "
+      f"{parts}  {r['idle_share']:.0%}"
+    )
   if args.out:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"rows": results}, indent=1))
