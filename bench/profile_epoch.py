@@ -12,6 +12,12 @@ Time is exclusive (a while loop's own thunk on the CPU does not count its body's
 ``idle`` is the epochs' wall-clock minus the time some device op was running: launches, host
 work and the synchronisation on each while loop's predicate. Prints a table, writes JSON.
 
+On a GPU, run it with ``XLA_FLAGS=--xla_gpu_enable_command_buffer=``: command buffers (CUDA
+graphs) show in the trace as ``command_buffer_N``, not as the instructions they hold, and land in
+``unmapped`` (``bench/gpu.sh``'s ``profile`` job sets the flag). On a CPU, tracing every thunk
+slows the epoch 2-4x (``epoch_ms`` against ``epoch_ms_untraced``), most in the physics' many small
+ops.
+
   python bench/profile_epoch.py --preset gpu --algo gail --epochs 3
   python bench/profile_epoch.py --preset cpu --algo ppo --epochs 1      # 2-core CPU
 """
