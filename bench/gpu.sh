@@ -95,6 +95,10 @@ for job in "$@"; do
       XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" \
         timeout ${PROFILE_S:-150} python3 bench/profile_epoch.py --preset gpu --algo gail ppo --epochs 3 \
         --out "$out/profile_gpu.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
+    state_cost)
+      # A step's cost under random, holding and pushing actions, per solver cap (bench/state_cost.py).
+      timeout ${STATE_S:-240} python3 bench/state_cost.py --batch ${STATE_BATCH:-4096} --steps 150 \
+        --solver ${SOLVERS:-10:10 5:5} --out "$out/state_cost_gpu.json" 2>&1 | grep --line-buffered -v warp | tee -a "$out/log.txt" ;;
     sweep_workers)
       # After evaltable: the same programs from its cache, run one at a time and all at once.
       timeout 100 python3 bench/sweep.py --policies ${POLICIES:-/tmp/run_gail/policy.npz} --repeats 4 --workers 1 0 \

@@ -1,0 +1,114 @@
+"""How a batched step's cost depends on what the policy does, and on the solver's iteration caps.
+
+MJX's Newton solver runs a while loop over the whole batch until its slowest environment has
+converged (or hit ``solver_iterations``), so the same batch costs more when some environment is
+in a hard state. This times ``--steps`` auto-resetting control steps under three action sources:
+``random`` (uniform over the three actions), ``hold`` (action 0 throughout) and ``push`` (keeps
+tilting one way, chosen by the goal's side, so that objects slide the rail's length, drop and
+reset over and over), for each ``ITER:LS`` solver cap. It also reports the
+mean per-environment successes and drops over the run, a coarse check that a cap leaves the
+physics' outcomes alone (the physics tests are the real check). Prints a table, writes JSON.
+
+  python bench/state_cost.py --batch 64 --steps 150 --solver 10:10 5:5     # 2-core CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+
+
+def build(batch: int, steps: int, iters: int, ls: int, mode: str):
+  """The lowered program of ``steps`` auto-resetting steps of ``batch`` envs under ``mode``."""
+  from regrasp_mjx.config import EnvConfig
+  from regrasp_mjx.env import RegraspEnv
+
+  env = RegraspEnv(
+    EnvConfig(
+      friction_range=(0.1, 0.5),
+      mass_range_g=(100.0, 200.0),
+      solver_iterations=iters,
+      ls_iterations=ls,
+    )
+  )
+
+  def run(key):
+    state = jax.vmap(env.reset)(jax.random.split(key, batch))
+
+    def body(st, k):
+      k_act, k_reset = jax.random.split(k)
+      if mode == "random":
+        a = jax.random.randint(k_act, (batch,), 0, 3)
+      elif mode == "hold":
+        a = jnp.zeros((batch,), jnp.int32)
+      else:  # push: one tilt direction per goal side, kept up
+        a = jnp.where(st.pipeline_state.goal_mm > 0, 1, 2).astype(jnp.int32)
+      nxt = jax.vmap(env.step)(st, a)
+      fresh = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
+      done = nxt.done > 0
+      pick = lambda x, y: jnp.where(done.reshape(done.shape + (1,) * (x.ndim - 1)), x, y)  # noqa: E731
+      out = nxt.replace(
+        pipeline_state=jax.tree.map(pick, fresh.pipeline_state, nxt.pipeline_state),
+        obs=pick(fresh.obs, nxt.obs),
+      )
+      return out, (nxt.metrics["success"].mean(), nxt.metrics["dropped"].mean())
+
+    _, (win, drop) = jax.lax.scan(body, state, jax.random.split(key, steps))
+    return win.sum(), drop.sum()
+
+  return jax.jit(run).lower(jax.random.PRNGKey(0))
+
+
+def main():
+  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  p.add_argument("--batch", type=int, default=64)
+  p.add_argument("--steps", type=int, default=150)
+  p.add_argument("--solver", nargs="+", default=["10:10", "5:5"], help="ITERATIONS:LS_ITERATIONS")
+  p.add_argument("--modes", nargs="+", default=["random", "hold", "push"])
+  p.add_argument("--out", type=pathlib.Path, default=None)
+  args = p.parse_args()
+  rows = []
+  for spec in args.solver:
+    iters, ls = (int(x) for x in spec.split(":"))
+    for mode in args.modes:
+      t0 = time.perf_counter()
+      exe = build(args.batch, args.steps, iters, ls, mode).compile()
+      compile_s = time.perf_counter() - t0
+      jax.block_until_ready(exe(jax.random.PRNGKey(0)))
+      t0 = time.perf_counter()
+      win, drop = jax.block_until_ready(exe(jax.random.PRNGKey(1)))
+      run_s = time.perf_counter() - t0
+      rows.append(
+        {
+          "solver": spec,
+          "mode": mode,
+          "batch": args.batch,
+          "steps": args.steps,
+          "env_steps_per_s": round(args.batch * args.steps / run_s),
+          "successes_per_env": round(float(win), 3),
+          "drops_per_env": round(float(drop), 3),
+          "compile_s": round(compile_s, 1),
+        }
+      )
+      print(json.dumps(rows[-1]), flush=True)
+  print(f"\ndevice: {jax.devices()[0].device_kind}")
+  print(f"{'solver':>7} {'mode':>7} {'env steps/s':>12} {'successes':>10} {'drops':>7}")
+  for r in rows:
+    print(
+      f"{r['solver']:>7} {r['mode']:>7} {r['env_steps_per_s']:12,d} "
+      f"{r['successes_per_env']:10.2f} {r['drops_per_env']:7.2f}"
+    )
+  if args.out:
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(
+      json.dumps({"device": jax.devices()[0].device_kind, "rows": rows}, indent=1)
+    )
+
+
+if __name__ == "__main__":
+  main()
