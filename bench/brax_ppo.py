@@ -42,7 +42,7 @@ def main():
 
   import jax
 
-  from regrasp_mjx import brax_adapter
+  from regrasp_mjx import brax_adapter, io
   from regrasp_mjx.config import EnvConfig
 
   brax_adapter.install_device_put_replicated()
@@ -73,10 +73,7 @@ def main():
     )
     print(json.dumps(log[-1]), flush=True)
     if args.out:  # the log so far, so that a run stopped by a timeout keeps what it measured
-      args.out.parent.mkdir(parents=True, exist_ok=True)
-      tmp = args.out.with_suffix(".partial")
-      tmp.write_text(json.dumps({"summary": None, "log": log}, indent=1))
-      tmp.replace(args.out)
+      io.atomic_write_json(args.out, {"summary": None, "log": log})
 
   batch = args.num_envs * args.unroll_length // args.num_minibatches
   ppo.train(
@@ -136,8 +133,7 @@ def main():
   }
   print(json.dumps(summary, indent=1))
   if args.out:
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"summary": summary, "log": log}, indent=1))
+    io.atomic_write_json(args.out, {"summary": summary, "log": log})
 
 
 if __name__ == "__main__":

@@ -15,8 +15,7 @@ work and the synchronisation on each while loop's predicate. Prints a table, wri
 On a GPU, run it with ``XLA_FLAGS=--xla_gpu_enable_command_buffer=``: command buffers (CUDA
 graphs) show in the trace as ``command_buffer_N``, not as the instructions they hold, and land in
 ``unmapped`` (``bench/gpu.sh``'s ``profile`` job sets the flag). On a CPU, tracing every thunk
-slows the epoch 2-4x (``epoch_ms`` against ``epoch_ms_untraced``), most in the physics' many small
-ops.
+slows the epoch 2-4x (``epoch_ms`` against ``epoch_ms_untraced``).
 
   python bench/profile_epoch.py --preset gpu --algo gail --epochs 3
   python bench/profile_epoch.py --preset cpu --algo ppo --epochs 1      # 2-core CPU
@@ -110,11 +109,9 @@ def _busy_ns(intervals: list[tuple[int, int]]) -> int:
   return total
 
 
-def attribute(xplane: pathlib.Path, module: str, scopes: dict[str, str]) -> tuple[dict, int, dict]:
-  """(exclusive ns per scope, device-busy ns, ns of the costliest unmapped ops) of a trace."""
-  from jax.profiler import ProfileData
-
-  data = ProfileData.from_file(str(xplane))
+def attribute(data, module: str, scopes: dict[str, str]) -> tuple[dict, int, dict]:
+  """(exclusive ns per scope, device-busy ns, ns of the costliest unmapped ops) of a trace
+  (a ``jax.profiler.ProfileData``)."""
   per, unmapped = collections.Counter(), collections.Counter()
   busy = []
   for plane in data.planes:
@@ -151,6 +148,8 @@ def main():
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
 
+  from jax.profiler import ProfileData
+
   from regrasp_mjx import training
   from regrasp_mjx.config import PRESETS
 
@@ -179,14 +178,11 @@ def main():
         jax.block_until_ready(ts)
         wall_ns = (time.perf_counter() - t0) * 1e9
       (xplane,) = pathlib.Path(d).rglob("*.xplane.pb")
-      per, busy, unmapped = attribute(xplane, module, scopes)
+      data = ProfileData.from_file(str(xplane))
+      per, busy, unmapped = attribute(data, module, scopes)
       if not per:  # no device timeline (a GPU without CUPTI): say what the trace held
-        from jax.profiler import ProfileData
-
-        planes = ProfileData.from_file(str(xplane)).planes
-        print(
-          "no op events of", module, "in planes", [(pl.name, len(list(pl.lines))) for pl in planes]
-        )
+        planes = [(pl.name, len(list(pl.lines))) for pl in data.planes]
+        print("no op events of", module, "in planes", planes)
     total = sum(per.values())
     row = {
       "algo": algo,

@@ -48,15 +48,8 @@ def build(batch: int, steps: int, iters: int, ls: int, mode: str):
         a = jnp.zeros((batch,), jnp.int32)
       else:  # push: one tilt direction per goal side, kept up
         a = jnp.where(st.pipeline_state.goal_mm > 0, 1, 2).astype(jnp.int32)
-      nxt = jax.vmap(env.step)(st, a)
-      fresh = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
-      done = nxt.done > 0
-      pick = lambda x, y: jnp.where(done.reshape(done.shape + (1,) * (x.ndim - 1)), x, y)  # noqa: E731
-      out = nxt.replace(
-        pipeline_state=jax.tree.map(pick, fresh.pipeline_state, nxt.pipeline_state),
-        obs=pick(fresh.obs, nxt.obs),
-      )
-      return out, (nxt.metrics["success"].mean(), nxt.metrics["dropped"].mean())
+      nxt, stepped = jax.vmap(env.step_autoreset)(st, a, jax.random.split(k_reset, batch))
+      return nxt, (stepped.metrics["success"].mean(), stepped.metrics["dropped"].mean())
 
     _, (win, drop) = jax.lax.scan(body, state, jax.random.split(key, steps))
     return win.sum(), drop.sum()

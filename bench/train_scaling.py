@@ -31,7 +31,6 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
-import jax.numpy as jnp
 
 
 def _programs(cfg, profile: bool):
@@ -51,15 +50,9 @@ def _programs(cfg, profile: bool):
 
     def body(st, k):
       k_act, k_reset = jax.random.split(k)
-      nst = jax.vmap(env.step)(st, jax.random.randint(k_act, (b,), 0, 3))
-      fresh = jax.vmap(env.reset)(jax.random.split(k_reset, b))
-      done = nst.done > 0
-      pick = lambda x, y: jnp.where(done.reshape(done.shape + (1,) * (x.ndim - 1)), x, y)  # noqa: E731
-      nst = nst.replace(
-        pipeline_state=jax.tree.map(pick, fresh.pipeline_state, nst.pipeline_state),
-        obs=pick(fresh.obs, nst.obs),
-      )
-      return nst, nst.reward.mean()
+      a = jax.random.randint(k_act, (b,), 0, 3)
+      nst, stepped = jax.vmap(env.step_autoreset)(st, a, jax.random.split(k_reset, b))
+      return nst, stepped.reward.mean()
 
     st, r = jax.lax.scan(body, state, jax.random.split(key, steps))
     return r.mean() + 0 * st.obs.sum()

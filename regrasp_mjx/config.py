@@ -50,7 +50,8 @@ class EnvConfig:
   Russell 1999): F = shaping_discount * Phi(s') - Phi(s), Phi = k * W_target * d with d = +1
   when a positive wrist angle slides the object towards the goal and -1 otherwise. It gives the
   ~30 tilt steps before the object first moves, which the paper's reward leaves flat, a
-  gradient. 0: the paper's reward; 2000: PPO learns the task (README, BENCHMARKS.md)."""
+  gradient. 0: the paper's reward; with 2000 PPO learns the task from some seeds, not all
+  (README, BENCHMARKS.md)."""
   shaping_discount: float = 1.0
   """gamma_s of the shaping term. 1 (the default): F = k (Phi(s') - Phi(s)), which to a learner
   discounting by gamma < 1 is the potential-based term plus a reward of (1 - gamma) k Phi(s') for

@@ -116,6 +116,22 @@ class RegraspEnv(Env):
       info=info,
     )
 
+  def step_autoreset(self, state: State, action: jax.Array, key: jax.Array) -> tuple[State, State]:
+    """(next state, stepped state): a finished episode restarts from ``reset(key)``.
+
+    The stepped state keeps the finished episode's reward, done, metrics and final observation
+    for the learner; the next state is what the following step starts from.
+    """
+    stepped = self.step(state, action)
+    fresh = self.reset(key)
+    done = stepped.done > 0
+    reset_or = lambda a, b: jnp.where(done, a, b)  # noqa: E731
+    nxt = stepped.replace(
+      pipeline_state=jax.tree.map(reset_or, fresh.pipeline_state, stepped.pipeline_state),
+      obs=reset_or(fresh.obs, stepped.obs),
+    )
+    return nxt, stepped
+
   # The task itself ----------------------------------------------------------------------------
   def reset_task(
     self,

@@ -110,18 +110,6 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
   def env_reset(key):
     return env.reset(key)
 
-  def env_step_autoreset(state: State, action, key):
-    """Steps one environment; a finished episode restarts with a fresh random reset."""
-    nstate = env.step(state, action)
-    fresh = env.reset(key)
-    done = nstate.done > 0
-    reset_or = lambda a, b: jnp.where(done, a, b)  # noqa: E731
-    out = nstate.replace(
-      pipeline_state=jax.tree.map(reset_or, fresh.pipeline_state, nstate.pipeline_state),
-      obs=reset_or(fresh.obs, nstate.obs),
-    )
-    return out, nstate
-
   # ----------------------------------------------------------------------------------------- init
   def init(key) -> TrainState:
     k_pol, k_val, k_disc, k_env, key = jax.random.split(key, 5)
@@ -162,7 +150,7 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
         action = jax.random.categorical(k_act, logits).astype(jnp.int32)
         log_prob = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
       with jax.named_scope("env"):
-        new_state, stepped = jax.vmap(env_step_autoreset)(
+        new_state, stepped = jax.vmap(env.step_autoreset)(
           env_state, action, jax.random.split(k_reset, cfg.num_envs)
         )
       trunc = stepped.info["truncation"]

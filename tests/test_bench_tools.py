@@ -67,7 +67,7 @@ def test_scopes_are_read_from_hlo_and_a_real_trace(tmp_path):
       jax.block_until_ready(compiled(x))
   (xplane,) = tmp_path.rglob("*.xplane.pb")
   module = re.match(r"HloModule (\S+?),", text).group(1)
-  per, busy, _ = prof.attribute(xplane, module, scopes)
+  per, busy, _ = prof.attribute(jax.profiler.ProfileData.from_file(str(xplane)), module, scopes)
   assert per and busy > 0
   assert set(per) <= {*prof.SCOPES, "other", "unmapped"}
   # The sine runs under physics; the fused dot, tanh and sum end in learning's reduction.
