@@ -50,8 +50,8 @@ class EnvConfig:
   Russell 1999): F = shaping_discount * Phi(s') - Phi(s), Phi = k * W_target * d with d = +1
   when a positive wrist angle slides the object towards the goal and -1 otherwise. It gives the
   ~30 tilt steps before the object first moves, which the paper's reward leaves flat, a
-  gradient. 0: the paper's reward; with 2000 PPO learns the task from some seeds, not all
-  (README, BENCHMARKS.md)."""
+  gradient. 0: the paper's reward; with 2000 PPO learned the task from 3 of 4 seeds within
+  131,072 env steps at 512 environments (README, BENCHMARKS.md)."""
   shaping_discount: float = 1.0
   """gamma_s of the shaping term. 1 (the default): F = k (Phi(s') - Phi(s)), which to a learner
   discounting by gamma < 1 is the potential-based term plus a reward of (1 - gamma) k Phi(s') for
@@ -195,8 +195,12 @@ class NetConfig:
   """Hidden layers of the value network."""
   disc_hidden: tuple[int, ...] = (128, 128)
   """Hidden layers of the GAIL discriminator on (observation, one-hot action)."""
-  obs_clip: float = 10.0
-  """Normalized observations are clipped to +-obs_clip (0: no clipping)."""
+  obs_clip: float = 0.0
+  """Normalized observations are clipped to +-obs_clip (0: no clipping, as Brax's PPO does).
+
+  A clip binds early in PPO: the untrained policy barely moves the object, the normalizer's
+  object-position std starts near 4 mm, and a clip of 10 hid every position beyond about 40 mm,
+  the goals' range (BENCHMARKS.md, "PPO with tilt shaping")."""
 
   def __post_init__(self):
     for name in ("policy_hidden", "value_hidden", "disc_hidden"):
