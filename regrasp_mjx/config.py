@@ -195,19 +195,22 @@ class NetConfig:
   """Hidden layers of the value network."""
   disc_hidden: tuple[int, ...] = (128, 128)
   """Hidden layers of the GAIL discriminator on (observation, one-hot action)."""
-  obs_clip: float = 0.0
-  """Normalized observations are clipped to +-obs_clip (0: no clipping, as Brax's PPO does).
+  obs_clip: float | None = None
+  """Normalized observations are clipped to +-obs_clip (0: no clipping). None: the algorithm's
+  default, which TrainConfig fills in: 0 for PPO (as Brax's PPO), 10 for GAIL and BC.
 
-  A clip binds early in PPO: the untrained policy barely moves the object, the normalizer's
-  object-position std starts near 4 mm, and a clip of 10 hid every position beyond about 40 mm,
-  the goals' range (BENCHMARKS.md, "PPO with tilt shaping")."""
+  PPO's normalizer starts from its untrained policy's observations, where the object hardly
+  moves: its object-position std starts near 4 mm, and a clip of 10 hid every position beyond
+  about 40 mm, the goals' range (BENCHMARKS.md, "The cause: the observation clip"). GAIL's and
+  BC's start from the demonstrations, whose positions span the rail; their GPU figures were
+  measured with the clip of 10."""
 
   def __post_init__(self):
     for name in ("policy_hidden", "value_hidden", "disc_hidden"):
       sizes = getattr(self, name)
       if not sizes or any(int(h) < 1 for h in sizes):
         raise ValueError(f"{name} must be a non-empty list of positive sizes, got {sizes}")
-    if self.obs_clip < 0:
+    if self.obs_clip is not None and not self.obs_clip >= 0:
       raise ValueError(f"obs_clip must be >= 0, got {self.obs_clip}")
 
 
@@ -340,6 +343,9 @@ class TrainConfig:
   def __post_init__(self):
     if self.algo not in ALGOS:
       raise ValueError(f"unknown algo {self.algo!r}; expected one of {', '.join(ALGOS)}")
+    if self.net.obs_clip is None:  # the algorithm's default (NetConfig.obs_clip)
+      clip = 0.0 if self.algo == "ppo" else 10.0
+      object.__setattr__(self, "net", dataclasses.replace(self.net, obs_clip=clip))
     for name in (
       "num_envs",
       "unroll_length",

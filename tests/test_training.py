@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from regrasp_mjx import checkpoint, run, training
-from regrasp_mjx.config import EnvConfig, PPOConfig, TrainConfig
+from regrasp_mjx.config import EnvConfig, NetConfig, PPOConfig, TrainConfig
 
 
 def tiny(algo, **kw):
@@ -125,6 +125,7 @@ def test_corrupt_checkpoint_falls_back(tmp_path, capsys):
     (["--object", "anvil"], "unknown object 'anvil'"),
     (["--friction", "0.5", "0.1"], "friction_range must satisfy"),
     (["--ppo.discount", "1.5"], "need 0 < discount < 1"),
+    (["--net.obs-clip", "-1"], "obs_clip must be >= 0, got -1.0"),
     (["--resume", "nowhere"], "no config.json there"),
   ],
 )
@@ -135,6 +136,16 @@ def test_bad_flags_fail_before_compiling(flags, msg):
   assert r.returncode == 2, r.stderr
   assert r.stderr.strip().splitlines() == [f"error: {msg}"] or msg in r.stderr.strip()
   assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_obs_clip_defaults_per_algorithm():
+  """PPO does not clip its normalized observations, GAIL and BC clip at 10; a given value stays."""
+  assert TrainConfig(algo="ppo").net.obs_clip == 0.0
+  assert TrainConfig(algo="gail").net.obs_clip == TrainConfig(algo="bc").net.obs_clip == 10.0
+  cfg = TrainConfig.gpu(algo="ppo", net=NetConfig(obs_clip=5.0))
+  assert cfg.net.obs_clip == 5.0
+  assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+  assert TrainConfig.from_dict(TrainConfig(algo="gail").to_dict()).net.obs_clip == 10.0
 
 
 def test_invalid_demos_file_is_rejected(tmp_path):
