@@ -89,6 +89,13 @@ for job in "$@"; do
         --evals $((epochs / 2 + 1)) --out "$out/brax_ppo_race.json" 2>&1 | grep --line-buffered -v warp | grep -v "^W1" > "$out/brax_race.txt"
       tail -n 5 "$out/brax_race.txt" | tee -a "$out/log.txt"
       python3 bench/ppo_race.py --run /tmp/run_ppo_race --brax "$out/brax_ppo_race.json" --out "$out/ppo_race.json" 2>&1 | tee -a "$out/log.txt" ;;
+    ppo_solo)
+      # regrasp_mjx PPO alone, as ppo_race runs it (fresh compilation cache, PPO_ENV flags), to 0.95.
+      t0=$(date +%s.%N)
+      timeout ${PPO_S:-120} python3 train.py --preset gpu --algo ppo --target-success 0.95 --no-progress \
+        --epochs ${RACE_EPOCHS:-16} ${PPO_ENV:-} --out /tmp/run_ppo_solo --cache /tmp/jaxcache_solo_$RANDOM 2>&1 | grep --line-buffered -v warp | tee -a "$out/log.txt"
+      python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')" | tee -a "$out/log.txt"
+      cp /tmp/run_ppo_solo/metrics.csv "$out/metrics_ppo_solo.csv" ;;
     profile)
       # Where the epoch's device time goes (jax.profiler trace, attributed by named scope).
       # Command buffers (CUDA graphs) hide their kernels from the trace: off while profiling.
