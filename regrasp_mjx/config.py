@@ -201,7 +201,7 @@ class NetConfig:
 
   PPO's normalizer starts from its untrained policy's observations, where the object hardly
   moves: its object-position std starts near 4 mm, and a clip of 10 hid every position beyond
-  about 40 mm, the goals' range (BENCHMARKS.md, "The cause: the observation clip"). GAIL's and
+  about 40 mm, the goals' range (BENCHMARKS.md, "The observation clip"). GAIL's and
   BC's start from the demonstrations, whose positions span the rail; their GPU figures were
   measured with the clip of 10."""
 
