@@ -12,6 +12,18 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCAT
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/gpu.txt"
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$out/gpu.txt"
 shift || true
+
+# ppo_timed NAME TIMEOUT FLAGS...: regrasp_mjx PPO on the gpu preset with PPO_ENV's flags and a
+# fresh compilation cache, timed from process start to exit; metrics to $out/metrics_ppo_NAME.csv.
+ppo_timed() {
+  local name=$1 limit=$2; shift 2
+  local t0; t0=$(date +%s.%N)
+  timeout "$limit" python3 train.py --preset gpu --algo ppo --no-progress "$@" ${PPO_ENV:-} \
+    --out "/tmp/run_ppo_$name" --cache "/tmp/jaxcache_${name}_$RANDOM" 2>&1 | grep --line-buffered -v warp
+  python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')"
+  cp "/tmp/run_ppo_$name/metrics.csv" "$out/metrics_ppo_$name.csv"
+}
+
 for job in "$@"; do
   echo "=== $job" | tee -a "$out/log.txt"
   case $job in
@@ -79,23 +91,15 @@ for job in "$@"; do
       # regrasp_mjx PPO and Brax PPO over the same env steps (RACE_EPOCHS epochs of 4,096 x 32 x 2;
       # Brax evaluates as often, every 2 epochs), one after the other, on PPO_ENV / BRAX_ENV.
       epochs=${RACE_EPOCHS:-40}
-      t0=$(date +%s.%N)
-      timeout ${PPO_S:-170} python3 train.py --preset gpu --algo ppo --no-progress --epochs $epochs ${PPO_ENV:-} \
-        --out /tmp/run_ppo_race --cache /tmp/jaxcache_race_$RANDOM 2>&1 | grep --line-buffered -v warp > "$out/ppo_race.txt"
-      python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')" | tee -a "$out/ppo_race.txt"
+      ppo_timed race ${PPO_S:-170} --epochs $epochs > "$out/ppo_race.txt"
       tail -n 12 "$out/ppo_race.txt" | tee -a "$out/log.txt"
-      cp /tmp/run_ppo_race/metrics.csv "$out/metrics_ppo_race.csv"
       timeout ${BRAX_S:-220} python3 bench/brax_ppo.py --randomize ${BRAX_ENV:-} --timesteps $((epochs * 262144)) \
         --evals $((epochs / 2 + 1)) --out "$out/brax_ppo_race.json" 2>&1 | grep --line-buffered -v warp | grep -v "^W1" > "$out/brax_race.txt"
       tail -n 5 "$out/brax_race.txt" | tee -a "$out/log.txt"
       python3 bench/ppo_race.py --run /tmp/run_ppo_race --brax "$out/brax_ppo_race.json" --out "$out/ppo_race.json" 2>&1 | tee -a "$out/log.txt" ;;
     ppo_solo)
       # regrasp_mjx PPO alone, as ppo_race runs it (fresh compilation cache, PPO_ENV flags), to 0.95.
-      t0=$(date +%s.%N)
-      timeout ${PPO_S:-120} python3 train.py --preset gpu --algo ppo --target-success 0.95 --no-progress \
-        --epochs ${RACE_EPOCHS:-16} ${PPO_ENV:-} --out /tmp/run_ppo_solo --cache /tmp/jaxcache_solo_$RANDOM 2>&1 | grep --line-buffered -v warp | tee -a "$out/log.txt"
-      python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')" | tee -a "$out/log.txt"
-      cp /tmp/run_ppo_solo/metrics.csv "$out/metrics_ppo_solo.csv" ;;
+      ppo_timed solo ${PPO_S:-120} --epochs ${RACE_EPOCHS:-16} --target-success 0.95 | tee -a "$out/log.txt" ;;
     profile)
       # Where the epoch's device time goes (jax.profiler trace, attributed by named scope).
       # Command buffers (CUDA graphs) hide their kernels from the trace: off while profiling.

@@ -150,7 +150,7 @@ def main():
 
   from jax.profiler import ProfileData
 
-  from regrasp_mjx import training
+  from regrasp_mjx import io, training
   from regrasp_mjx.config import PRESETS
 
   results = []
@@ -217,8 +217,7 @@ def main():
       f"{parts}  {r['idle_share']:.0%}"
     )
   if args.out:
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"rows": results}, indent=1))
+    io.atomic_write_json(args.out, {"rows": results})
   return results
 
 

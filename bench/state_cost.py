@@ -97,10 +97,9 @@ def main():
       f"{r['successes_per_env']:10.2f} {r['drops_per_env']:7.2f}"
     )
   if args.out:
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(
-      json.dumps({"device": jax.devices()[0].device_kind, "rows": rows}, indent=1)
-    )
+    from regrasp_mjx import io
+
+    io.atomic_write_json(args.out, {"device": jax.devices()[0].device_kind, "rows": rows})
 
 
 if __name__ == "__main__":

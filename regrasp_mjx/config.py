@@ -51,7 +51,8 @@ class EnvConfig:
   when a positive wrist angle slides the object towards the goal and -1 otherwise. It gives the
   ~30 tilt steps before the object first moves, which the paper's reward leaves flat, a
   gradient. 0: the paper's reward; with 2000 PPO learned the task from 3 of 4 seeds within
-  131,072 env steps at 512 environments (README, BENCHMARKS.md)."""
+  131,072 env steps at 512 environments on the CPU, and seed 0 did not at 2,048 (CPU) or 4,096
+  (H100) (README, BENCHMARKS.md)."""
   shaping_discount: float = 1.0
   """gamma_s of the shaping term. 1 (the default): F = k (Phi(s') - Phi(s)), which to a learner
   discounting by gamma < 1 is the potential-based term plus a reward of (1 - gamma) k Phi(s') for
@@ -202,7 +203,7 @@ class NetConfig:
   PPO's normalizer starts from its untrained policy's observations, where the object hardly
   moves: its object-position std starts near 4 mm, and a clip of 10 hid every position beyond
   about 40 mm, the goals' range (BENCHMARKS.md, "The observation clip"). GAIL's and
-  BC's start from the demonstrations, whose positions span the rail; their GPU figures were
+  BC's start from the demonstrations, whose positions span the rail; GAIL's GPU figures were
   measured with the clip of 10."""
 
   def __post_init__(self):
