@@ -1,7 +1,9 @@
 """Brax's own PPO (``brax.training.agents.ppo.train``) on the same environment: the peer baseline.
 
 Same task, network sizes (128-128 policy and value), observation normalization, batch shape and
-evaluation-success metric as ``train.py --preset gpu --algo ppo``; the three discrete actions
+evaluation as ``train.py --preset gpu --algo ppo``: success of the greedy policy (Brax's mode,
+``deterministic_eval=True``; ``--stochastic-eval`` gives Brax's default, which samples actions
+and scores higher while the policy is still learning, BENCHMARKS.md). The three discrete actions
 reach Brax's Gaussian head through ``regrasp_mjx.brax_adapter``. Prints env steps/s, the
 wall-clock time (and steps) of the first evaluation at or above the target, and writes JSON.
 
@@ -36,6 +38,12 @@ def main():
   p.add_argument("--drop-penalty", type=float, default=None, help="EnvConfig.drop_penalty")
   p.add_argument("--entropy-cost", type=float, default=0.003)
   p.add_argument("--learning-rate", type=float, default=3e-4)
+  p.add_argument(
+    "--stochastic-eval",
+    action="store_true",
+    help="evaluate Brax's sampled policy (Brax's default) instead of its mode, the greedy "
+    "policy that train.py evaluates and deploys",
+  )
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
@@ -94,6 +102,9 @@ def main():
     clipping_epsilon=0.2,
     max_grad_norm=0.5,
     num_evals=args.evals,
+    # train.py's evaluation runs the greedy policy (argmax), as the deployed policy does; Brax's
+    # default (deterministic_eval=False) samples its actions, a different policy.
+    deterministic_eval=not args.stochastic_eval,
     num_eval_envs=args.eval_envs,
     seed=args.seed,
     network_factory=functools.partial(
@@ -116,6 +127,7 @@ def main():
     "env": cfg.to_dict(),
     "entropy_cost": args.entropy_cost,
     "learning_rate": args.learning_rate,
+    "deterministic_eval": not args.stochastic_eval,
     "num_envs": args.num_envs,
     "total_s": total,
     "first_eval_s (compile + eval)": first,
