@@ -3,7 +3,7 @@
 Same task, network sizes (128-128 policy and value), observation normalization, batch shape and
 evaluation as ``train.py --preset gpu --algo ppo``: success of the greedy policy (Brax's mode,
 ``deterministic_eval=True``; ``--stochastic-eval`` gives Brax's default, which samples actions
-and scores higher while the policy is still learning, BENCHMARKS.md). The three discrete actions
+and scored higher while the policy was still learning in the run measured, BENCHMARKS.md). The three discrete actions
 reach Brax's Gaussian head through ``regrasp_mjx.brax_adapter``. Prints env steps/s, the
 wall-clock time (and steps) of the first evaluation at or above the target, and writes JSON.
 
