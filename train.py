@@ -75,7 +75,7 @@ def build_config(args) -> TrainConfig:
     env_ov["friction_range"] = tuple(args.friction)
   if args.mass:
     env_ov["mass_range_g"] = tuple(args.mass)
-  cfg = PRESETS[args.preset]()
+  cfg = PRESETS[args.preset](**({"algo": args.algo} if args.algo else {}))
   env = dataclasses.replace(cfg.env, **env_ov) if env_ov else cfg.env
   ov.pop("env", None)
   return cli.apply(dataclasses.replace(cfg, env=env), ov)

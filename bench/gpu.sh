@@ -97,6 +97,30 @@ for job in "$@"; do
         --evals $((epochs / 2 + 1)) --out "$out/brax_ppo_race.json" 2>&1 | grep --line-buffered -v warp | grep -v "^W1" > "$out/brax_race.txt"
       tail -n 5 "$out/brax_race.txt" | tee -a "$out/log.txt"
       python3 bench/ppo_race.py --run /tmp/run_ppo_race --brax "$out/brax_ppo_race.json" --out "$out/ppo_race.json" 2>&1 | tee -a "$out/log.txt" ;;
+    ppo_lr)
+      # PPO's learning rate at the gpu preset's batch: LRS (default 3e-4 1e-4 5e-5) and the gaussian
+      # head at 1e-4, 4 seeds each (vmapped), the variants as concurrent processes on one card:
+      # learning curves in env steps, not timings. metrics to $out/m_ppo_lr_NAME.csv.
+      pids=""
+      for v in ${LRS:-3e-4 1e-4 5e-5} gauss:1e-4; do
+        lr=${v#gauss:}; name=lr$lr; flags=""
+        [ "$v" != "$lr" ] && { name=gauss_lr$lr; flags="--net.policy-head gaussian"; }
+        (timeout ${VARIANT_S:-150} python3 train.py --preset gpu --algo ppo --no-progress $flags \
+          --ppo.learning-rate $lr ${PPO_ENV:-} --epochs ${EPOCHS:-6} --eval-every 1 --eval-envs 500 --seeds 4 \
+          --out "/tmp/run_$name" --cache "/tmp/jaxcache_$name" > "$out/ppo_lr_$name.txt" 2>&1
+         cp "/tmp/run_$name/metrics.csv" "$out/m_ppo_lr_$name.csv") &
+        pids="$pids $!"
+      done
+      wait $pids
+      python3 - "$out" <<'PY' | tee -a "$out/log.txt"
+import csv, glob, os, sys
+for f in sorted(glob.glob(f"{sys.argv[1]}/m_ppo_lr_*.csv")):
+  rows = list(csv.DictReader(open(f)))
+  for s in sorted({r["seed"] for r in rows}):
+    ev = [f"{float(r['eval/success']):.2f}" for r in rows if r["seed"] == s and r["eval/success"]]
+    print(os.path.basename(f)[9:-4], "seed", s, " ".join(ev))
+PY
+      ;;
     ppo_solo)
       # regrasp_mjx PPO alone, as ppo_race runs it (fresh compilation cache, PPO_ENV flags), to 0.95.
       ppo_timed solo ${PPO_S:-120} --epochs ${RACE_EPOCHS:-16} --target-success 0.95 | tee -a "$out/log.txt" ;;

@@ -49,6 +49,10 @@ def make_brax_env(cfg: EnvConfig | None = None) -> Env:
   return ContinuousActionWrapper(inner)
 
 
+PMAP_AXIS = "i"
+"""brax.training.agents.ppo.train's pmap axis name (its _PMAP_AXIS_NAME)."""
+
+
 def install_device_put_replicated() -> None:
   """Restores ``jax.device_put_replicated`` (removed in jax 0.10) for Brax 0.14's trainers."""
   if hasattr(jax, "device_put_replicated"):
@@ -56,8 +60,12 @@ def install_device_put_replicated() -> None:
 
   def device_put_replicated(x, devices):
     devices = list(devices)
-    mesh = jax.sharding.Mesh(np.array(devices), ("replica",))
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("replica"))
+    # The mesh axis carries Brax's pmap axis name, so the replicated state has the sharding
+    # that ppo.train's pmapped steps return: under another name ("replica", as this shim had),
+    # each mix of the two shardings compiled the evaluation and the training step anew, four
+    # evaluations of about 15 s on an H200 (BENCHMARKS.md, "Brax's recompilations").
+    mesh = jax.sharding.Mesh(np.array(devices), (PMAP_AXIS,))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(PMAP_AXIS))
 
     def put(a):
       a = jnp.asarray(a)

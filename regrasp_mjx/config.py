@@ -51,8 +51,9 @@ class EnvConfig:
   when a positive wrist angle slides the object towards the goal and -1 otherwise. It gives the
   ~30 tilt steps before the object first moves, which the paper's reward leaves flat, a
   gradient. 0: the paper's reward; with 2000 PPO learned the task from 3 of 4 seeds within
-  131,072 env steps at 512 environments on the CPU, and seed 0 did not at 2,048 (CPU) or 4,096
-  (H100) (README, BENCHMARKS.md)."""
+  131,072 env steps at 512 environments on the CPU; at 4,096 (the gpu preset) seed 0 did not at
+  learning rate 3e-4 (H100), and seeds 0-3 did within 1,572,864 env steps at 1e-4, the gpu
+  preset's PPO rate (H200) (README, BENCHMARKS.md)."""
   shaping_discount: float = 1.0
   """gamma_s of the shaping term. 1 (the default): F = k (Phi(s') - Phi(s)), which to a learner
   discounting by gamma < 1 is the potential-based term plus a reward of (1 - gamma) k Phi(s') for
@@ -182,6 +183,11 @@ class EnvConfig:
     return cls(**d)
 
 
+POLICY_HEADS = ("categorical", "gaussian")
+"""NetConfig.policy_head's choices."""
+GAUSSIAN_BIN = 0.5 * math.log(2.0)
+"""atanh(1/3): the gaussian head's bin edges, where Brax's tanh(x) crosses +-1/3."""
+
 ACTIONS = ("hold", "+0.01 rad", "-0.01 rad")
 """The paper's discrete actions; 1 raises the palm's +y end, so the object slides towards -y."""
 
@@ -191,7 +197,16 @@ class NetConfig:
   """Network sizes (the paper's Table 2: three-layer MLPs, 128-128 hidden, ReLU)."""
 
   policy_hidden: tuple[int, ...] = (128, 128)
-  """Hidden layers of the categorical policy."""
+  """Hidden layers of the policy."""
+  policy_head: str = "categorical"
+  """How the policy chooses among the three actions while it learns (PPO and GAIL).
+  "categorical": three logits, the paper's policy. "gaussian": Brax PPO's head on one axis, a
+  mean and a scale per state; a sample x below -GAUSSIAN_BIN is -0.01 rad, above +GAUSSIAN_BIN
+  +0.01 rad, between them hold (the bins of tanh(x) at +-1/3), and the entropy bonus is Brax's
+  tanh-Gaussian one. Its greedy action, the bin of the mean, is the argmax of the logits
+  (GAUSSIAN_BIN, mean, -mean), so evaluation, export and deployment see a categorical policy
+  either way (networks.policy_logits). For comparisons with Brax PPO: on this task it learned
+  worse than the categorical head in every run measured (BENCHMARKS.md)."""
   value_hidden: tuple[int, ...] = (128, 128)
   """Hidden layers of the value network."""
   disc_hidden: tuple[int, ...] = (128, 128)
@@ -211,6 +226,10 @@ class NetConfig:
       sizes = getattr(self, name)
       if not sizes or any(int(h) < 1 for h in sizes):
         raise ValueError(f"{name} must be a non-empty list of positive sizes, got {sizes}")
+    if self.policy_head not in POLICY_HEADS:
+      raise ValueError(
+        f"unknown policy_head {self.policy_head!r}; expected one of {', '.join(POLICY_HEADS)}"
+      )
     if self.obs_clip is not None and not self.obs_clip >= 0:
       raise ValueError(f"obs_clip must be >= 0, got {self.obs_clip}")
 
@@ -220,7 +239,7 @@ class PPOConfig:
   """PPO: clipped surrogate, GAE, value loss, entropy bonus (also GAIL's generator)."""
 
   learning_rate: float = 3e-4
-  """Adam step size of the policy and value networks."""
+  """Adam step size of the policy and value networks (the gpu preset's PPO: 1e-4)."""
   discount: float = 0.99
   """gamma. The paper's Table 3 uses 0.95 (the paper preset does too), a 20-step horizon that
   is shorter than the ~30 steps of tilting before the object first moves; 0.99 lets PPO credit
@@ -344,6 +363,11 @@ class TrainConfig:
   def __post_init__(self):
     if self.algo not in ALGOS:
       raise ValueError(f"unknown algo {self.algo!r}; expected one of {', '.join(ALGOS)}")
+    if self.algo == "bc" and self.net.policy_head != "categorical":
+      raise ValueError(
+        f"net.policy_head {self.net.policy_head!r} is for ppo and gail; bc fits the "
+        "categorical policy's logits to the demonstrated actions"
+      )
     if self.net.obs_clip is None:  # the algorithm's default (NetConfig.obs_clip)
       clip = 0.0 if self.algo == "ppo" else 10.0
       object.__setattr__(self, "net", dataclasses.replace(self.net, obs_clip=clip))
@@ -396,8 +420,15 @@ class TrainConfig:
 
   @classmethod
   def gpu(cls, **kw) -> TrainConfig:
-    """Thousands of environments, tuned for wall-clock time to success on one GPU."""
+    """Thousands of environments, tuned for wall-clock time to success on one GPU.
+
+    PPO's learning rate here is 1e-4, not 3e-4: with minibatches of 16,384 transitions its
+    policy, stepping as far per update on far less noisy gradients, left the task unlearned at
+    3e-4 (BENCHMARKS.md, "PPO's learning rate at large batches"). GAIL keeps 3e-4, at which its
+    GPU figures were measured. Pass algo to get the algorithm's preset.
+    """
     env = kw.pop("env", EnvConfig(friction_range=(0.1, 0.5), mass_range_g=(100.0, 200.0)))
+    lr = 1e-4 if kw.get("algo") == "ppo" else 3e-4
     base = dict(
       preset="gpu",
       env=env,
@@ -409,7 +440,7 @@ class TrainConfig:
       # An evaluation of 1,000 trials costs about as much as 1.7 epochs (150 sequential steps
       # against 64): every second epoch halves that share of the time to success.
       eval_every=2,
-      ppo=PPOConfig(num_minibatches=8, update_epochs=2),
+      ppo=PPOConfig(num_minibatches=8, update_epochs=2, learning_rate=lr),
     )
     return cls(**{**base, **kw})
 

@@ -55,6 +55,9 @@ class Transition(NamedTuple):
 
   obs: jax.Array
   action: jax.Array
+  latent: jax.Array
+  """What the behaviour log-probability is of: the action (as a float) for the categorical head,
+  the pre-binning sample for the gaussian one."""
   log_prob: jax.Array
   reward: jax.Array
   done: jax.Array
@@ -146,9 +149,8 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
       obs = env_state.obs
       # Named scopes label the device time of each part for bench/profile_epoch.py.
       with jax.named_scope("policy"):
-        logits = nets.policy.apply(ts.policy_params, nets_lib.normalize(nets, ts.normalizer, obs))
-        action = jax.random.categorical(k_act, logits).astype(jnp.int32)
-        log_prob = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
+        obs_n = nets_lib.normalize(nets, ts.normalizer, obs)
+        action, log_prob, latent = nets_lib.sample_action(nets, ts.policy_params, obs_n, k_act)
       with jax.named_scope("env"):
         new_state, stepped = jax.vmap(env.step_autoreset)(
           env_state, action, jax.random.split(k_reset, cfg.num_envs)
@@ -158,6 +160,7 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
       tr = Transition(
         obs=obs,
         action=action,
+        latent=latent,
         log_prob=log_prob,
         reward=stepped.reward,
         done=done,
@@ -249,23 +252,24 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     )
     n = cfg.batch_size
     flat = lambda x: x.reshape((n, *x.shape[2:]))  # noqa: E731
-    data = (flat(traj.obs), flat(traj.action), flat(traj.log_prob), flat(adv), flat(targets))
+    data = (flat(traj.obs), flat(traj.latent), flat(traj.log_prob), flat(adv), flat(targets))
 
-    def loss_fn(params, batch):
+    def loss_fn(params, batch, k_ent):
       pp, vp = params
-      obs, act, old_lp, a, tgt = batch
+      obs, latent, old_lp, a, tgt = batch
       if pcfg.normalize_advantage:
         a = (a - a.mean()) / (a.std() + 1e-8)
       obs_n = nets_lib.normalize(nets, ts.normalizer, obs)
-      logits = nets.policy.apply(pp, obs_n)
+      log_prob, entropy = nets_lib.log_prob_and_entropy(nets, pp, obs_n, latent, k_ent)
       v = nets.value.apply(vp, obs_n)[..., 0]
-      return losses.ppo_loss(
-        logits, v, act, old_lp, a, tgt, pcfg.clip_eps, pcfg.entropy_cost, pcfg.value_cost
+      return losses.ppo_loss_from_log_probs(
+        log_prob, entropy, v, old_lp, a, tgt, pcfg.clip_eps, pcfg.entropy_cost, pcfg.value_cost
       )
 
-    def minibatch(carry, batch):
+    def minibatch(carry, x):
       params, opt = carry
-      (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+      batch, k_ent = x
+      (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, k_ent)
       updates, opt = optimizer.update(grads, opt, params)
       aux = {**aux, "loss": loss, "grad_norm": optax.tree.norm(grads)}
       return (optax.apply_updates(params, updates), opt), aux
@@ -273,7 +277,10 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     def epoch_pass(carry, k):
       perm = jax.random.permutation(k, n)
       mb = jax.tree.map(lambda x: x[perm].reshape((pcfg.num_minibatches, -1, *x.shape[1:])), data)
-      return jax.lax.scan(minibatch, carry, mb)
+      # The gaussian head's entropy samples, one key per minibatch; folded off k, so that the
+      # categorical head's permutations are the ones they were before the head existed.
+      k_ent = jax.random.split(jax.random.fold_in(k, 1), pcfg.num_minibatches)
+      return jax.lax.scan(minibatch, carry, (mb, k_ent))
 
     (params, opt), aux = jax.lax.scan(
       epoch_pass,
@@ -363,7 +370,8 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     is evaluated in about its episode length rather than the full horizon.
     """
     policy = lambda obs: jnp.argmax(  # noqa: E731
-      nets.policy.apply(ts.policy_params, nets_lib.normalize(nets, ts.normalizer, obs)), -1
+      nets_lib.policy_logits(nets, ts.policy_params, nets_lib.normalize(nets, ts.normalizer, obs)),
+      -1,
     ).astype(jnp.int32)
     state = jax.vmap(eval_env.reset)(jax.random.split(key, cfg.eval_envs))
     z = jnp.zeros((cfg.eval_envs,))

@@ -108,6 +108,27 @@ def test_brax_ppo_trains_through_the_adapter():
   assert action.shape == (1,) and -1.0 <= float(action[0]) <= 1.0
 
 
+def test_replicated_state_keeps_the_sharding_of_brax_pmap_outputs():
+  """Brax's evaluator and training step are jitted over the replicated state and over their own
+  pmapped outputs: unless both carry one sharding, each mix compiles them again (the shim's old
+  mesh axis name did, BENCHMARKS.md "Brax's recompilations")."""
+  from regrasp_mjx import brax_adapter
+
+  brax_adapter.install_device_put_replicated()
+  from brax.training.agents.ppo import train as ppo
+
+  state = {"w": jnp.ones((3,)), "count": jnp.zeros(())}
+  rep = jax.device_put_replicated(state, jax.local_devices()[:1])
+  stepped = jax.pmap(lambda t: jax.tree.map(lambda a: a + 1, t), axis_name=ppo._PMAP_AXIS_NAME)(rep)
+  for a, b in zip(jax.tree.leaves(rep), jax.tree.leaves(stepped), strict=True):
+    assert a.sharding == b.sharding
+  f = jax.jit(lambda t: t["w"].sum() + t["count"])
+  unpmap = lambda t: jax.tree.map(lambda a: a.addressable_shards[0].data.squeeze(0), t)  # noqa: E731
+  f(unpmap(rep))
+  f(unpmap(stepped))
+  assert f._cache_size() == 1
+
+
 def test_continuous_mapping():
   from regrasp_mjx.brax_adapter import continuous_to_discrete
 

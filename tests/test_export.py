@@ -9,7 +9,7 @@ import numpy as np
 from brax.training.acme import running_statistics
 
 from regrasp_mjx import checkpoint, export, networks, training
-from regrasp_mjx.config import TrainConfig
+from regrasp_mjx.config import NetConfig, TrainConfig
 from regrasp_mjx.deploy.policy import load_policy
 
 
@@ -40,6 +40,31 @@ def test_numpy_policy_matches_jax(tmp_path):
   meta = pol.metadata
   assert meta["obs_names"][:2] == ["wrist_angle_rad", "object_pos_mm"]
   assert meta["ctrl_dt_s"] == cfg.env.ctrl_dt and meta["algo"] == "gail"
+
+
+def test_gaussian_head_exports_its_greedy_policy(tmp_path):
+  # The gaussian head's 2 outputs are folded into 3 logits whose argmax is the bin of its mean.
+  cfg = TrainConfig.cpu(
+    algo="ppo", num_envs=4, unroll_length=4, net=NetConfig(policy_head="gaussian")
+  )
+  trainer, ts = _state(cfg)
+  p = ts.policy_params["params"]  # a wider mean than at initialization, to reach every bin
+  out = {"kernel": p["out"]["kernel"] * 10.0, "bias": p["out"]["bias"] + 0.1}
+  ts = ts.replace(policy_params={"params": {**p, "out": out}})
+  path = export.export_policy(tmp_path / "g.npz", cfg, ts.policy_params, ts.normalizer)
+  pol = load_policy(path)
+  obs = np.random.default_rng(1).normal(size=(10_000, 4)).astype(np.float32)
+  obs *= np.array([0.5, 80.0, 50.0, 60.0], np.float32)
+  obs_n = networks.normalize(trainer.nets, ts.normalizer, jnp.asarray(obs))
+  mean = trainer.nets.policy.apply(ts.policy_params, obs_n)[..., 0]
+  greedy = np.asarray(networks.gaussian_bin(mean))
+  assert len(np.unique(greedy)) == 3  # the check sees all three bins
+  np.testing.assert_array_equal(pol.act(obs), greedy)
+  make_policy = networks.make_inference_fn(trainer.nets)
+  actions, _ = jax.jit(make_policy(ts.policy_params, ts.normalizer, deterministic=True))(
+    jnp.asarray(obs), jax.random.PRNGKey(0)
+  )
+  np.testing.assert_array_equal(np.asarray(actions), greedy)
 
 
 def test_export_cli_from_a_checkpoint(tmp_path):

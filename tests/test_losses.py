@@ -116,3 +116,23 @@ def test_bce_is_stable_for_large_logits():
   assert jax.grad(lambda z: losses.bce_with_logits(z, 1.0))(jnp.float32(-100.0)) == pytest.approx(
     -1.0
   )
+
+
+def test_gaussian_head_log_prob_entropy_and_bins():
+  from regrasp_mjx import networks
+  from regrasp_mjx.config import GAUSSIAN_BIN
+
+  # mean 0.5, raw scale 0: std = softplus(0) + 0.001 = ln 2 + 0.001 = 0.694147; at x = 1,
+  # log N = -0.5 (0.5 / 0.694147)^2 - ln 0.694147 - 0.5 ln(2 pi) = -0.259424 + 0.365084 - 0.918939.
+  out = jnp.array([0.5, 0.0])
+  np.testing.assert_allclose(networks.gaussian_log_prob(out, jnp.array(1.0)), -0.813289, atol=1e-5)
+  # Brax's estimate: the Gaussian's entropy 0.5 + 0.918939 - 0.365084 = 1.053855, plus
+  # log |d tanh / dx| = log(1 - tanh(x)^2) at the sample the key draws.
+  key = jax.random.PRNGKey(5)
+  x = 0.5 + 0.6941472 * jax.random.normal(key, ())
+  expected = 1.053855 + np.log(1.0 - np.tanh(float(x)) ** 2)
+  np.testing.assert_allclose(networks.gaussian_entropy(out, key), expected, atol=1e-4)
+  # Bin edges at atanh(1/3): tanh of the edge is 1/3, the brax_adapter's threshold.
+  np.testing.assert_allclose(np.tanh(GAUSSIAN_BIN), 1.0 / 3.0, atol=1e-7)
+  xs = jnp.array([-1.0, -GAUSSIAN_BIN - 1e-4, 0.0, GAUSSIAN_BIN + 1e-4, 2.0])
+  np.testing.assert_array_equal(networks.gaussian_bin(xs), [2, 2, 0, 1, 1])

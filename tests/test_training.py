@@ -83,6 +83,18 @@ def test_ppo_improves_its_return(tmp_path):
   assert float(rows[-1]["reward/env"]) > float(rows[1]["reward/env"])
 
 
+def test_ppo_gaussian_head_trains_and_exports(tmp_path):
+  cfg = tiny("ppo", epochs=1, net=NetConfig(policy_head="gaussian"))
+  run.train(cfg, tmp_path, progress=False, log=lambda *_: None)
+  row = _rows(tmp_path / "metrics.csv")[-1]
+  # Brax's entropy estimate of a tanh-Gaussian (it has no lower bound) and the KL are finite.
+  assert np.isfinite(float(row["ppo/entropy"])) and float(row["ppo/approx_kl"]) >= 0.0
+  from regrasp_mjx.deploy.policy import load_policy
+
+  pol = load_policy(tmp_path / "policy.npz")
+  assert pol.act(np.zeros(4, np.float32)) in (0, 1, 2) and len(pol.metadata["actions"]) == 3
+
+
 def test_resume_equals_uninterrupted(tmp_path):
   # seeds=2, as gail_two_seeds: the same compiled programs (only the epoch count differs).
   cfg = tiny("gail", seeds=2, epochs=2)
@@ -126,6 +138,8 @@ def test_corrupt_checkpoint_falls_back(tmp_path, capsys):
     (["--friction", "0.5", "0.1"], "friction_range must satisfy"),
     (["--ppo.discount", "1.5"], "need 0 < discount < 1"),
     (["--net.obs-clip", "-1"], "obs_clip must be >= 0, got -1.0"),
+    (["--net.policy-head", "beta"], "unknown policy_head 'beta'; expected one of categorical"),
+    (["--algo", "bc", "--net.policy-head", "gaussian"], "'gaussian' is for ppo and gail"),
     (["--resume", "nowhere"], "no config.json there"),
   ],
 )
@@ -155,3 +169,18 @@ def test_invalid_demos_file_is_rejected(tmp_path):
     [sys.executable, "train.py", "--demos", str(bad)], capture_output=True, text=True, timeout=120
   )
   assert r.returncode == 2 and "missing arrays" in r.stderr and str(bad) in r.stderr
+
+
+def test_gpu_preset_learning_rate_per_algorithm():
+  """The gpu preset's PPO steps at 1e-4, GAIL at 3e-4; train.py passes --algo to the preset."""
+  import train
+
+  assert TrainConfig.gpu(algo="ppo").ppo.learning_rate == 1e-4
+  assert TrainConfig.gpu(algo="gail").ppo.learning_rate == TrainConfig.gpu().ppo.learning_rate
+  assert TrainConfig.gpu().ppo.learning_rate == 3e-4
+  cfg = train.build_config(train.parse(["--preset", "gpu", "--algo", "ppo"]))
+  assert cfg.algo == "ppo" and cfg.ppo.learning_rate == 1e-4
+  cfg = train.build_config(
+    train.parse(["--preset", "gpu", "--algo", "ppo", "--ppo.learning-rate", "3e-4"])
+  )
+  assert cfg.ppo.learning_rate == 3e-4 and cfg.ppo.num_minibatches == 8
