@@ -171,7 +171,7 @@ def test_invalid_demos_file_is_rejected(tmp_path):
   assert r.returncode == 2 and "missing arrays" in r.stderr and str(bad) in r.stderr
 
 
-def test_gpu_preset_learning_rate_per_algorithm():
+def test_presets_per_algorithm_through_train_py():
   """The gpu preset's PPO steps at 1e-4, GAIL at 3e-4; train.py passes --algo to the preset."""
   import train
 
@@ -180,6 +180,11 @@ def test_gpu_preset_learning_rate_per_algorithm():
   assert TrainConfig.gpu().ppo.learning_rate == 3e-4
   cfg = train.build_config(train.parse(["--preset", "gpu", "--algo", "ppo"]))
   assert cfg.algo == "ppo" and cfg.ppo.learning_rate == 1e-4
+  # The algorithm's own defaults reach train.py (the preset was once built as GAIL's, so PPO
+  # runs got GAIL's observation clip of 10).
+  assert cfg.net.obs_clip == 0.0
+  assert train.build_config(train.parse(["--algo", "ppo"])).net.obs_clip == 0.0
+  assert train.build_config(train.parse(["--algo", "gail"])).net.obs_clip == 10.0
   cfg = train.build_config(
     train.parse(["--preset", "gpu", "--algo", "ppo", "--ppo.learning-rate", "3e-4"])
   )
