@@ -90,6 +90,11 @@ def main():
   p.add_argument("--num-envs", type=int, nargs="+", default=[1024, 4096, 16384, 65536])
   p.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 8], help="at the preset's envs")
   p.add_argument("--repeats", type=int, default=3)
+  p.add_argument(
+    "--rollouts-all",
+    action="store_true",
+    help="time the rollout program at every batch size (default: at the preset's only)",
+  )
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
 
@@ -99,7 +104,7 @@ def main():
   for algo in args.algos:
     base = PRESETS[args.preset](algo=algo)
     for n in args.num_envs:
-      jobs.append((algo, n, 1, n == base.num_envs))
+      jobs.append((algo, n, 1, args.rollouts_all or n == base.num_envs))
     for s in args.seeds:
       if s != 1:
         jobs.append((algo, base.num_envs, s, False))
