@@ -62,8 +62,9 @@ def install_device_put_replicated() -> None:
     devices = list(devices)
     # The mesh axis carries Brax's pmap axis name, so the replicated state has the sharding
     # that ppo.train's pmapped steps return: under another name ("replica", as this shim had),
-    # each mix of the two shardings compiled the evaluation and the training step anew, four
-    # evaluations of about 15 s on an H200 (BENCHMARKS.md, "Brax's recompilations").
+    # each mix of the two shardings compiled the evaluation and the training step anew (two
+    # extra evaluation compiles and one of the training step on the CPU; BENCHMARKS.md, "Brax's
+    # recompilations").
     mesh = jax.sharding.Mesh(np.array(devices), (PMAP_AXIS,))
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(PMAP_AXIS))
 

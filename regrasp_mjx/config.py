@@ -422,9 +422,9 @@ class TrainConfig:
   def gpu(cls, **kw) -> TrainConfig:
     """Thousands of environments, tuned for wall-clock time to success on one GPU.
 
-    PPO's learning rate here is 1e-4, not 3e-4: with minibatches of 16,384 transitions its
-    policy, stepping as far per update on far less noisy gradients, left the task unlearned at
-    3e-4 (BENCHMARKS.md, "PPO's learning rate at large batches"). GAIL keeps 3e-4, at which its
+    PPO's learning rate here is 1e-4, not 3e-4: with minibatches of 16,384 transitions, 1 of 4
+    seeds had learned the task within 1,048,576 env steps at 3e-4 and 3 of 4 at 1e-4 (H200;
+    BENCHMARKS.md, "PPO's learning rate at large batches"). GAIL keeps 3e-4, at which its
     GPU figures were measured. Pass algo to get the algorithm's preset.
     """
     env = kw.pop("env", EnvConfig(friction_range=(0.1, 0.5), mass_range_g=(100.0, 200.0)))

@@ -15,7 +15,7 @@ import sys
 import numpy as np
 
 from regrasp_mjx import cmdline
-from regrasp_mjx.config import GAUSSIAN_BIN, TrainConfig
+from regrasp_mjx.config import TrainConfig
 from regrasp_mjx.deploy import policy as np_policy
 
 OBS_UNITS = {
@@ -31,18 +31,18 @@ OBS_UNITS = {
 def policy_layers(policy_params) -> list[tuple[np.ndarray, np.ndarray]]:
   """Flax MLP params -> [(w, b), ...] in layer order (hidden_0, hidden_1, ..., out).
 
-  A gaussian head's last layer (2 outputs: mean, scale) is folded into the 3 logits
-  (GAUSSIAN_BIN, mean, -mean) of networks.policy_logits, whose argmax is its greedy action.
+  A gaussian head's last layer (2 outputs: mean, raw scale) is composed with
+  networks.GAUSSIAN_TO_LOGITS, so the file holds the 3 logits of networks.policy_logits.
   """
   p = policy_params["params"]
   names = sorted((k for k in p if k.startswith("hidden_")), key=lambda k: int(k.split("_")[1]))
   layers = [(np.asarray(p[k]["kernel"]), np.asarray(p[k]["bias"])) for k in [*names, "out"]]
   w, b = layers[-1]
   if w.shape[1] == 2:
-    fold = np.array([0.0, 1.0, -1.0], np.float32)  # mean -> (0, mean, -mean)
-    w = w[:, :1] * fold
-    b = b[0] * fold + np.array([GAUSSIAN_BIN, 0.0, 0.0], np.float32)
-    layers[-1] = (w.astype(np.float32), b.astype(np.float32))
+    from regrasp_mjx.networks import GAUSSIAN_TO_LOGITS  # jax and flax: only once a policy exists
+
+    fw, fb = GAUSSIAN_TO_LOGITS
+    layers[-1] = ((w @ fw).astype(np.float32), (b @ fw + fb).astype(np.float32))
   return layers
 
 

@@ -32,37 +32,13 @@ def gae(rewards, values, next_values, terminal, done, discount, lam):
 
 
 def ppo_loss(
-  logits, values, actions, old_log_probs, advantages, targets, clip_eps, entropy_cost, value_cost
+  log_probs, entropy, values, old_log_probs, advantages, targets, clip_eps, entropy_cost, value_cost
 ):
-  """Clipped surrogate + value MSE - entropy bonus of a categorical policy; (loss, aux dict)."""
-  log_probs_all = jax.nn.log_softmax(logits)
-  log_probs = jnp.take_along_axis(log_probs_all, actions[..., None], -1)[..., 0]
-  entropy = -(jnp.exp(log_probs_all) * log_probs_all).sum(-1)
-  return ppo_loss_from_log_probs(
-    log_probs,
-    entropy,
-    values,
-    old_log_probs,
-    advantages,
-    targets,
-    clip_eps,
-    entropy_cost,
-    value_cost,
-  )
+  """Clipped surrogate + value MSE - entropy bonus; (loss, aux dict).
 
-
-def ppo_loss_from_log_probs(
-  log_probs,
-  entropy,
-  values,
-  old_log_probs,
-  advantages,
-  targets,
-  clip_eps,
-  entropy_cost,
-  value_cost,
-):
-  """ppo_loss given the taken actions' log-probabilities and per-sample entropies (any head)."""
+  log_probs are the taken actions' log-probabilities under the current policy and entropy the
+  per-sample entropies, from either policy head (networks.log_prob_and_entropy).
+  """
   ratio = jnp.exp(log_probs - old_log_probs)
   surrogate = jnp.minimum(
     ratio * advantages, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantages

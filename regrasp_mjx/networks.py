@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.training.acme import running_statistics
 from flax import struct
 
@@ -24,6 +25,13 @@ from regrasp_mjx.config import GAUSSIAN_BIN, NetConfig
 N_ACTIONS = 3
 MIN_STD = 0.001
 """The gaussian head's scale is softplus(raw) + MIN_STD, as Brax's NormalTanhDistribution."""
+GAUSSIAN_TO_LOGITS = (
+  np.array([[0.0, 1.0, -1.0], [0.0, 0.0, 0.0]], np.float32),
+  np.array([GAUSSIAN_BIN, 0.0, 0.0], np.float32),
+)
+"""(W [2, 3], b [3]): the gaussian head's outputs (mean, raw scale) -> the logits
+(GAUSSIAN_BIN, mean, -mean), whose argmax is gaussian_bin(mean), the greedy action. export
+folds the map into the last layer."""
 
 
 class MLP(nn.Module):
@@ -63,9 +71,22 @@ def make_networks(obs_size: int, cfg: NetConfig) -> Networks:
   )
 
 
+def categorical_log_prob_and_entropy(logits: jax.Array, actions: jax.Array):
+  """(log p(actions) [...], entropy [...]) of the categorical head's logits [..., 3]."""
+  log_probs_all = jax.nn.log_softmax(logits)
+  log_prob = jnp.take_along_axis(log_probs_all, actions[..., None], -1)[..., 0]
+  return log_prob, -(jnp.exp(log_probs_all) * log_probs_all).sum(-1)
+
+
 def gaussian_split(out: jax.Array) -> tuple[jax.Array, jax.Array]:
   """The gaussian head's [..., 2] outputs -> (mean, scale), each [...]."""
   return out[..., 0], jax.nn.softplus(out[..., 1]) + MIN_STD
+
+
+def gaussian_sample(out: jax.Array, key: jax.Array) -> jax.Array:
+  """One pre-binning sample x ~ N(mean, scale) [...]."""
+  mean, std = gaussian_split(out)
+  return mean + std * jax.random.normal(key, mean.shape)
 
 
 def gaussian_log_prob(out: jax.Array, x: jax.Array) -> jax.Array:
@@ -84,10 +105,9 @@ def gaussian_entropy(out: jax.Array, key: jax.Array) -> jax.Array:
   sample reaches tanh's flat tails, so the bonus keeps the mean and scale near the bins' edges
   rather than only widening the scale.
   """
-  mean, std = gaussian_split(out)
-  x = mean + std * jax.random.normal(key, mean.shape)
+  x = gaussian_sample(out, key)
   log_det = 2.0 * (jnp.log(2.0) - x - jax.nn.softplus(-2.0 * x))
-  return 0.5 + 0.5 * jnp.log(2.0 * jnp.pi) + jnp.log(std) + log_det
+  return 0.5 + 0.5 * jnp.log(2.0 * jnp.pi) + jnp.log(gaussian_split(out)[1]) + log_det
 
 
 def gaussian_bin(x: jax.Array) -> jax.Array:
@@ -95,46 +115,43 @@ def gaussian_bin(x: jax.Array) -> jax.Array:
   return jnp.where(x > GAUSSIAN_BIN, 1, jnp.where(x < -GAUSSIAN_BIN, 2, 0)).astype(jnp.int32)
 
 
-def policy_logits(nets: Networks, policy_params, obs_n: jax.Array) -> jax.Array:
-  """Categorical logits [..., 3] of the policy on normalized observations.
-
-  For the gaussian head, (GAUSSIAN_BIN, mean, -mean): their argmax is gaussian_bin(mean), the
-  greedy action. They are a linear map of the head's outputs, which export folds into the last
-  layer.
-  """
-  out = nets.policy.apply(policy_params, obs_n)
+def _logits(nets: Networks, out: jax.Array) -> jax.Array:
   if nets.policy_head == "categorical":
     return out
-  mean = out[..., 0]
-  return jnp.stack([jnp.full_like(mean, GAUSSIAN_BIN), mean, -mean], -1)
+  w, b = GAUSSIAN_TO_LOGITS
+  return out @ w + b
 
 
-def sample_action(nets: Networks, policy_params, obs_n: jax.Array, key: jax.Array):
-  """The behaviour policy: (action [...] int32, log_prob [...], latent [...]).
-
-  latent is the gaussian head's pre-binning sample, which its PPO ratio is taken on; for the
-  categorical head it is the action as a float.
-  """
-  out = nets.policy.apply(policy_params, obs_n)
+def _sample(nets: Networks, out: jax.Array, key: jax.Array):
   if nets.policy_head == "categorical":
     action = jax.random.categorical(key, out).astype(jnp.int32)
-    log_prob = jnp.take_along_axis(jax.nn.log_softmax(out), action[..., None], -1)[..., 0]
-    return action, log_prob, action.astype(jnp.float32)
-  mean, std = gaussian_split(out)
-  x = mean + std * jax.random.normal(key, mean.shape)
+    return action, categorical_log_prob_and_entropy(out, action)[0], None
+  x = gaussian_sample(out, key)
   return gaussian_bin(x), gaussian_log_prob(out, x), x
 
 
-def log_prob_and_entropy(nets: Networks, policy_params, obs_n, latent, key):
-  """(log pi(latent | obs) [...], entropy [...]) for PPO's loss; key draws the gaussian head's
-  entropy sample."""
+def policy_logits(nets: Networks, policy_params, obs_n: jax.Array) -> jax.Array:
+  """Categorical logits [..., 3] of the policy on normalized observations; for the gaussian head
+  GAUSSIAN_TO_LOGITS of its outputs, whose argmax is its greedy action."""
+  return _logits(nets, nets.policy.apply(policy_params, obs_n))
+
+
+def sample_action(nets: Networks, policy_params, obs_n: jax.Array, key: jax.Array):
+  """The behaviour policy: (action [...] int32, log_prob [...], latent [...] or None).
+
+  latent is the gaussian head's pre-binning sample, which its PPO ratio is taken on; None for
+  the categorical head, whose ratio is taken on the action.
+  """
+  return _sample(nets, nets.policy.apply(policy_params, obs_n), key)
+
+
+def log_prob_and_entropy(nets: Networks, policy_params, obs_n, taken, key):
+  """(log pi(taken | obs) [...], entropy [...]) for PPO's loss; taken is the action for the
+  categorical head, the latent for the gaussian one, and key draws the latter's entropy sample."""
   out = nets.policy.apply(policy_params, obs_n)
   if nets.policy_head == "categorical":
-    log_probs_all = jax.nn.log_softmax(out)
-    action = latent.astype(jnp.int32)
-    log_prob = jnp.take_along_axis(log_probs_all, action[..., None], -1)[..., 0]
-    return log_prob, -(jnp.exp(log_probs_all) * log_probs_all).sum(-1)
-  return gaussian_log_prob(out, latent), gaussian_entropy(out, key)
+    return categorical_log_prob_and_entropy(out, taken)
+  return gaussian_log_prob(out, taken), gaussian_entropy(out, key)
 
 
 def init_normalizer(obs_size: int) -> running_statistics.RunningStatisticsState:
@@ -165,10 +182,9 @@ def make_inference_fn(nets: Networks):
 
   def make_policy(policy_params, norm, deterministic: bool = False):
     def policy(obs, key):
-      obs_n = normalize(nets, norm, obs)
-      logits = policy_logits(nets, policy_params, obs_n)
-      sampled, _, _ = sample_action(nets, policy_params, obs_n, key)
-      action = jnp.where(deterministic, jnp.argmax(logits, -1), sampled)
+      out = nets.policy.apply(policy_params, normalize(nets, norm, obs))
+      logits = _logits(nets, out)
+      action = jnp.argmax(logits, -1) if deterministic else _sample(nets, out, key)[0]
       return action.astype(jnp.int32), jax.nn.softmax(logits)
 
     return policy

@@ -55,9 +55,9 @@ class Transition(NamedTuple):
 
   obs: jax.Array
   action: jax.Array
-  latent: jax.Array
-  """What the behaviour log-probability is of: the action (as a float) for the categorical head,
-  the pre-binning sample for the gaussian one."""
+  latent: jax.Array | None
+  """The gaussian head's pre-binning sample, which the behaviour log-probability is of; None for
+  the categorical head, whose log-probability is of the action."""
   log_prob: jax.Array
   reward: jax.Array
   done: jax.Array
@@ -252,17 +252,18 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     )
     n = cfg.batch_size
     flat = lambda x: x.reshape((n, *x.shape[2:]))  # noqa: E731
-    data = (flat(traj.obs), flat(traj.latent), flat(traj.log_prob), flat(adv), flat(targets))
+    taken = traj.action if traj.latent is None else traj.latent
+    data = (flat(traj.obs), flat(taken), flat(traj.log_prob), flat(adv), flat(targets))
 
     def loss_fn(params, batch, k_ent):
       pp, vp = params
-      obs, latent, old_lp, a, tgt = batch
+      obs, taken, old_lp, a, tgt = batch
       if pcfg.normalize_advantage:
         a = (a - a.mean()) / (a.std() + 1e-8)
       obs_n = nets_lib.normalize(nets, ts.normalizer, obs)
-      log_prob, entropy = nets_lib.log_prob_and_entropy(nets, pp, obs_n, latent, k_ent)
+      log_prob, entropy = nets_lib.log_prob_and_entropy(nets, pp, obs_n, taken, k_ent)
       v = nets.value.apply(vp, obs_n)[..., 0]
-      return losses.ppo_loss_from_log_probs(
+      return losses.ppo_loss(
         log_prob, entropy, v, old_lp, a, tgt, pcfg.clip_eps, pcfg.entropy_cost, pcfg.value_cost
       )
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from regrasp_mjx import losses
+from regrasp_mjx import losses, networks
 
 
 def _gae_reference(r, v, nv, term, done, gamma, lam):
@@ -78,11 +78,11 @@ def test_ppo_loss_hand_computed():
   # One sample, uniform policy (log p = -log 3) with old log p = -log 3 + log 2: ratio 0.5.
   # Advantage 1: min(0.5 * 1, clip(0.5, 0.8, 1.2) * 1) = 0.5 -> policy loss -0.5.
   # Value 2 vs target 0: 0.5 * 4 = 2, weighted 0.5 -> 1. Entropy log 3, cost 0.1.
-  logits = jnp.zeros((1, 3))
+  lp, ent = networks.categorical_log_prob_and_entropy(jnp.zeros((1, 3)), jnp.array([1]))
   loss, aux = losses.ppo_loss(
-    logits,
+    lp,
+    ent,
     jnp.array([2.0]),
-    jnp.array([1]),
     jnp.array([-np.log(3.0) + np.log(2.0)]),
     jnp.array([1.0]),
     jnp.array([0.0]),
@@ -96,9 +96,9 @@ def test_ppo_loss_hand_computed():
   assert float(loss) == pytest.approx(-0.5 + 0.5 * 2.0 - 0.1 * np.log(3), rel=1e-6)
   # Negative advantage -1 with ratio 0.5: min(-0.5, clip(0.5) = 0.8 * -1 = -0.8) = -0.8.
   _, aux = losses.ppo_loss(
-    logits,
+    lp,
+    ent,
     jnp.array([0.0]),
-    jnp.array([1]),
     jnp.array([-np.log(3.0) + np.log(2.0)]),
     jnp.array([-1.0]),
     jnp.array([0.0]),
@@ -119,7 +119,6 @@ def test_bce_is_stable_for_large_logits():
 
 
 def test_gaussian_head_log_prob_entropy_and_bins():
-  from regrasp_mjx import networks
   from regrasp_mjx.config import GAUSSIAN_BIN
 
   # mean 0.5, raw scale 0: std = softplus(0) + 0.001 = ln 2 + 0.001 = 0.694147; at x = 1,
