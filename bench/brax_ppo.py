@@ -6,6 +6,11 @@ evaluation as ``train.py --preset gpu --algo ppo``: success of the greedy policy
 and scored higher while the policy was still learning in the run measured, BENCHMARKS.md). The three discrete actions
 reach Brax's Gaussian head through ``regrasp_mjx.brax_adapter``. Prints env steps/s, the
 wall-clock time (and steps) of the first evaluation at or above the target, and writes JSON.
+Each log row carries three timings: ``wall_s`` from the call of ``ppo.train``, ``process_s`` from
+this script's start (before the jax imports, as train.py's printed ``total``), and
+``compile_s``, the seconds JAX has spent so far tracing, lowering and compiling (its
+``/jax/core/compile/*`` monitoring events), so that times to target compare with and without
+compilation.
 
   python bench/brax_ppo.py --num-envs 4096 --timesteps 20000000
 """
@@ -18,6 +23,13 @@ import json
 import pathlib
 import statistics
 import time
+
+_PROCESS_T0 = time.perf_counter()
+COMPILE_EVENTS = (
+  "/jax/core/compile/jaxpr_trace_duration",
+  "/jax/core/compile/jaxpr_to_mlir_module_duration",
+  "/jax/core/compile/backend_compile_duration",
+)
 
 
 def main():
@@ -54,6 +66,14 @@ def main():
   from regrasp_mjx.config import EnvConfig
 
   brax_adapter.install_device_put_replicated()
+  compiling = {"s": 0.0, "n": 0}
+
+  def on_duration(event, duration, **_):
+    if event in COMPILE_EVENTS:
+      compiling["s"] += duration
+      compiling["n"] += event == COMPILE_EVENTS[-1]
+
+  jax.monitoring.register_event_duration_secs_listener(on_duration)
   from brax.training.agents.ppo import networks as ppo_networks
   from brax.training.agents.ppo import train as ppo
 
@@ -71,6 +91,9 @@ def main():
       {
         "step": int(step),
         "wall_s": time.perf_counter() - t0,
+        "process_s": time.perf_counter() - _PROCESS_T0,
+        "compile_s": compiling["s"],
+        "compiles": compiling["n"],
         "eval_success": float(metrics.get("eval/episode_success", float("nan"))),
         # Brax's own timing of its training epochs (evaluations excluded; the first includes
         # compiling the training step) and of its evaluations.
@@ -137,6 +160,10 @@ def main():
     if (sps := [r["training_sps"] for r in log[2:]])
     else None,
     "time_to_target_s": hit["wall_s"] if hit else None,
+    "time_to_target_from_process_start_s": hit["process_s"] if hit else None,
+    "compile_s_before_target": hit["compile_s"] if hit else None,
+    "compile_s": compiling["s"],
+    "compiles": compiling["n"],
     "steps_to_target": hit["step"] if hit else None,
     "best_eval_success": max(r["eval_success"] for r in log) if log else None,
     "peak_device_bytes": (getattr(jax.devices()[0], "memory_stats", lambda: None)() or {}).get(

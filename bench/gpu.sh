@@ -96,7 +96,18 @@ for job in "$@"; do
       timeout ${BRAX_S:-220} python3 bench/brax_ppo.py --randomize ${BRAX_ENV:-} --timesteps $((epochs * 262144)) \
         --evals $((epochs / 2 + 1)) --out "$out/brax_ppo_race.json" 2>&1 | grep --line-buffered -v warp | grep -v "^W1" > "$out/brax_race.txt"
       tail -n 5 "$out/brax_race.txt" | tee -a "$out/log.txt"
-      python3 bench/ppo_race.py --run /tmp/run_ppo_race --brax "$out/brax_ppo_race.json" --out "$out/ppo_race.json" 2>&1 | tee -a "$out/log.txt" ;;
+      python3 bench/ppo_race.py --run /tmp/run_ppo_race --log "$out/ppo_race.txt" --brax "$out/brax_ppo_race.json" \
+        --out "$out/ppo_race.json" 2>&1 | tee -a "$out/log.txt" ;;
+    race_seeds)
+      # The race's other seeds (SEEDS, default 1 2 3), each trainer alone on the card: ours stops at
+      # 0.95 (RACE_EPOCHS at most), Brax runs RACE_EPOCHS' env steps; one table per seed.
+      epochs=${RACE_EPOCHS:-12}
+      for s in ${SEEDS:-1 2 3}; do
+        ppo_timed seed$s ${PPO_S:-120} --epochs $epochs --target-success 0.95 --seed $s > "/tmp/ppo_seed$s.txt"
+        timeout ${BRAX_S:-150} python3 bench/brax_ppo.py --randomize ${BRAX_ENV:-} --seed $s --timesteps $((epochs * 262144)) \
+          --evals $((epochs / 2 + 1)) --out "$out/brax_ppo_seed$s.json" 2>&1 | grep --line-buffered -v warp | grep -v "^W1" > /tmp/brax_seed$s.txt
+        python3 bench/ppo_race.py --run /tmp/run_ppo_seed$s --log "/tmp/ppo_seed$s.txt" --brax "$out/brax_ppo_seed$s.json" 2>&1 | tee -a "$out/log.txt"
+      done ;;
     ppo_lr)
       # PPO's learning rate at the gpu preset's batch: LRS (default 3e-4 1e-4 5e-5) and the gaussian
       # head at 1e-4, 4 seeds each (vmapped), the variants as concurrent processes on one card:
@@ -130,6 +141,11 @@ PY
       XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" \
         timeout ${PROFILE_S:-150} python3 bench/profile_epoch.py --preset gpu --algo gail ppo --epochs 3 \
         --out "$out/profile_gpu.json" 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
+    seed_axis)
+      # One seed under vmap or indexed (training.over_seeds): trace, compile and run of the epoch,
+      # the evaluation and the environment alone (bench/seed_axis.py).
+      timeout ${SEED_AXIS_S:-300} python3 bench/seed_axis.py --preset gpu --algo ${ALGO:-ppo} --repeats 5 \
+        --out "$out/seed_axis_gpu.json" 2>&1 | grep --line-buffered -v warp | tee -a "$out/log.txt" ;;
     state_cost)
       # A step's cost under random, holding and pushing actions, per solver cap (bench/state_cost.py).
       timeout ${STATE_S:-240} python3 bench/state_cost.py --batch ${STATE_BATCH:-4096} --steps 150 \

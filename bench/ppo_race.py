@@ -8,23 +8,41 @@ throughput over the whole run (env steps / training time, evaluations excluded),
 its intervals after the first, and the best evaluation. Throughputs leave out each trainer's
 first interval between logs (Brax compiles its training step in its first). Both runs go through the same phases of
 learning, so their throughputs cover the same kinds of states (MJX's solver cost depends on the
-state). Writes the table as JSON with ``--out``.
+state). Times to target are given three ways: on each trainer's own clock (train.py's ``wall_s``
+starts when ``run.train`` is called, after the imports; Brax's at its ``ppo.train`` call), from
+the process start for both (ours: plus the ``start-up`` seconds of train.py's log, ``--log``;
+Brax: its ``process_s``), and from the process start with compilation taken out (ours: the
+``compiled in`` seconds of the log; Brax: the JAX compile events counted before that
+evaluation). Writes
+the table as JSON with ``--out``.
 
-  python bench/ppo_race.py --run /tmp/run_ppo_race --brax brax_ppo_race.json --target 0.95
+  python bench/ppo_race.py --run /tmp/run_ppo_race --log ppo_race.txt --brax brax_ppo_race.json
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import math
 import pathlib
+import re
 import statistics
 
 
-def ours(run: pathlib.Path, target: float) -> dict:
-  """The summary of a train.py run folder (seed 0) from its metrics.csv."""
+def ours(run: pathlib.Path, target: float, log: pathlib.Path | None = None) -> dict:
+  """The summary of a train.py run folder (seed 0) from its metrics.csv (and its log)."""
+  compile_s = startup_s = None
+  if log is not None:
+    text = log.read_text()
+    found = re.search(r"compiled in ([0-9.]+) s", text), re.search(r"start-up ([0-9.]+) s", text)
+    if None in found:
+      raise SystemExit(
+        f"error: {log} lacks train.py's 'compiled in N s' or '(start-up N s)' line; "
+        "expected the output of a finished train.py run"
+      )
+    compile_s, startup_s = (float(f.group(1)) for f in found)
   with open(run / "metrics.csv", newline="") as f:
     rows = [r for r in csv.DictReader(f) if r["seed"] == "0"]
   if not rows:
@@ -44,6 +62,15 @@ def ours(run: pathlib.Path, target: float) -> dict:
     "env_steps": steps[-1],
     "first_log_s": num(rows[0], "wall_s"),
     "time_to_target_s": num(hit, "wall_s") if hit else None,
+    # train.py's start-up (imports, CUDA's start) is the whole run's time outside run.train:
+    # nearly all of it comes before run.train starts its clock.
+    "time_to_target_from_process_start_s": num(hit, "wall_s") + startup_s
+    if hit and startup_s is not None
+    else None,
+    "compile_s": compile_s,
+    "time_to_target_without_compile_s": num(hit, "wall_s") + startup_s - compile_s
+    if hit and compile_s is not None
+    else None,
     "steps_to_target": num(hit, "env_steps") if hit else None,
     "success_at_target": num(hit, "eval/success") if hit else None,
     "training_sps": (steps[-1] - steps[1]) / (train[-1] - train[1])
@@ -69,6 +96,12 @@ def brax(path: pathlib.Path, target: float) -> dict:
     "env_steps": float(log[-1]["step"]),
     "first_log_s": log[0]["wall_s"],
     "time_to_target_s": hit["wall_s"] if hit else None,
+    "time_to_target_from_process_start_s": hit.get("process_s") if hit else None,
+    "compile_s": hit.get("compile_s") if hit else None,
+    # From the process start, as ours: Brax's start-up (imports, environment) stays in.
+    "time_to_target_without_compile_s": hit["process_s"] - hit["compile_s"]
+    if hit and "compile_s" in hit
+    else None,
     "steps_to_target": float(hit["step"]) if hit else None,
     "success_at_target": hit["eval_success"] if hit else None,
     "training_sps": (log[-1]["step"] - log[1]["step"]) / (wt[-1] - wt[1])
@@ -82,12 +115,13 @@ def brax(path: pathlib.Path, target: float) -> dict:
 def main():
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--run", type=pathlib.Path, required=True, help="train.py run folder")
+  p.add_argument("--log", type=pathlib.Path, default=None, help="that run's train.py output")
   p.add_argument("--brax", type=pathlib.Path, required=True, help="bench/brax_ppo.py --out JSON")
   p.add_argument("--target", type=float, default=0.95)
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
   rows = []
-  for fn, src in ((ours, args.run), (brax, args.brax)):
+  for fn, src in ((functools.partial(ours, log=args.log), args.run), (brax, args.brax)):
     try:
       rows.append(fn(src, args.target))
     except FileNotFoundError as e:
@@ -108,9 +142,14 @@ def main():
     print(
       f"training throughput ratio (ours / Brax): {rows[0]['training_sps'] / rows[1]['training_sps']:.2f}"
     )
-    a, b = rows[0]["time_to_target_s"], rows[1]["time_to_target_s"]
-    if a and b:
-      print(f"time to target ratio (ours / Brax): {a / b:.2f}")
+    for k, what in (
+      ("time_to_target_s", "each trainer's own clock"),
+      ("time_to_target_from_process_start_s", "from process start"),
+      ("time_to_target_without_compile_s", "compilation taken out"),
+    ):
+      a, b = rows[0][k], rows[1][k]
+      if a and b:
+        print(f"time to target ratio (ours / Brax), {what}: {a:.1f} / {b:.1f} s = {a / b:.2f}")
   if args.out:
     args.out.write_text(json.dumps(rows, indent=1))
 

@@ -159,7 +159,9 @@ def main():
     if args.num_envs:
       cfg = dataclasses.replace(cfg, num_envs=args.num_envs)
     trainer = training.make_trainer(cfg)
-    ts = jax.block_until_ready(jax.jit(jax.vmap(trainer.init))(training.seed_keys(cfg)))
+    ts = jax.block_until_ready(
+      jax.jit(training.over_seeds(trainer.init, cfg.seeds))(training.seed_keys(cfg))
+    )
     t0 = time.perf_counter()
     compiled = jax.jit(jax.vmap(trainer.epoch), donate_argnums=0).lower(ts).compile()
     compile_s = time.perf_counter() - t0

@@ -81,8 +81,9 @@ class RunResult:
 def compile_fns(trainer: training.Trainer, state):
   """AOT-compiles epoch (donating its state) and evaluate for ``state``'s shapes and shardings.
 
-  The two programs are lowered in turn and compiled concurrently: XLA compiles outside the GIL
-  and each program holds a full physics step, so with cores to spare this nearly halves the wait.
+  The two programs are lowered in turn, each compiled as soon as it is lowered: XLA compiles
+  outside the GIL and each program holds a full physics step, so with cores to spare the
+  evaluation's tracing and both compilations overlap.
   Returns (epoch, evaluate, seconds).
   """
   from concurrent.futures import ThreadPoolExecutor
@@ -104,12 +105,16 @@ def compile_fns(trainer: training.Trainer, state):
     state,
   )
   keys = jax.ShapeDtypeStruct((trainer.cfg.seeds, 2), np.uint32)
-  lowered = [
-    jax.jit(jax.vmap(trainer.epoch), donate_argnums=0).lower(spec),
-    jax.jit(jax.vmap(trainer.evaluate)).lower(spec, keys),
-  ]
-  with ThreadPoolExecutor(len(lowered)) as pool:
-    epoch, evaluate = pool.map(lambda lo: lo.compile(), lowered)
+  seeds = trainer.cfg.seeds
+  with ThreadPoolExecutor(2) as pool:
+    # The epoch compiles while the evaluation is traced (tracing holds the GIL, XLA does not).
+    # The epoch stays under vmap even for one seed: indexed instead, its physics ran 20-25%
+    # slower on the CPU (BENCHMARKS.md "Compiling: the seed axis"); the evaluation ran faster.
+    lo = jax.jit(jax.vmap(trainer.epoch), donate_argnums=0).lower(spec)
+    epoch = pool.submit(lo.compile)
+    lo = jax.jit(training.over_seeds(trainer.evaluate, seeds)).lower(spec, keys)
+    evaluate = pool.submit(lo.compile)
+    epoch, evaluate = epoch.result(), evaluate.result()
   _COMPILED[key] = (epoch, evaluate)
   return epoch, evaluate, time.perf_counter() - t0
 
@@ -128,7 +133,7 @@ def load_run_state(source: str | pathlib.Path):
   except (json.JSONDecodeError, TypeError) as e:
     raise ValueError(f"{cfg_path}: not a valid run config ({e})") from e
   trainer = training.make_trainer(cfg)
-  template = jax.eval_shape(jax.vmap(trainer.init), training.seed_keys(cfg))
+  template = jax.eval_shape(training.over_seeds(trainer.init, cfg.seeds), training.seed_keys(cfg))
   if source.is_dir():
     found = checkpoint.load_latest(run_dir / "checkpoints", template)
     if found is None:
@@ -199,7 +204,7 @@ def train(
   run_dir = pathlib.Path(out_dir)
   ckpt_dir = run_dir / "checkpoints"
   trainer = training.make_trainer(cfg)  # validates the demonstrations before any compilation
-  template = jax.eval_shape(jax.vmap(trainer.init), training.seed_keys(cfg))
+  template = jax.eval_shape(training.over_seeds(trainer.init, cfg.seeds), training.seed_keys(cfg))
   run_dir.mkdir(parents=True, exist_ok=True)
   io.atomic_write_json(run_dir / "config.json", cfg.to_dict())
 
@@ -218,7 +223,9 @@ def train(
     if resume:
       log(f"no valid checkpoint in {ckpt_dir}; starting from scratch")
     t0 = time.perf_counter()
-    ts = jax.block_until_ready(jax.jit(jax.vmap(trainer.init))(training.seed_keys(cfg)))
+    ts = jax.block_until_ready(
+      jax.jit(training.over_seeds(trainer.init, cfg.seeds))(training.seed_keys(cfg))
+    )
     init_s = time.perf_counter() - t0
   ts = training.shard_batch(ts)
   epoch_fn, evaluate, compile_s = compile_fns(trainer, ts)

@@ -13,6 +13,7 @@ program, and the environment axis can be sharded over local devices (``shard_bat
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -404,6 +405,26 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
   return Trainer(
     cfg=cfg, env=env, nets=nets, init=init, epoch=epoch, evaluate=evaluate, rollout=rollout
   )
+
+
+def over_seeds(fn: Callable, seeds: int) -> Callable:
+  """``fn`` over a leading seed axis of every argument and result.
+
+  Several seeds: ``jax.vmap``. One seed: the axis is indexed away and put back, the same
+  computation without vmap's batching pass, which for the physics' nested while loops costs more
+  than tracing them (2-core CPU, gpu preset's PPO: tracing the evaluation 6.7 -> 2.4 s). The
+  compiled code differs: on the CPU the evaluation runs faster this way and the training epoch
+  slower, so ``run`` indexes the evaluation only (BENCHMARKS.md "Compiling: the seed axis").
+  """
+  if seeds > 1:
+    return jax.vmap(fn)
+
+  def one(*args):
+    out = fn(*jax.tree.map(lambda x: x[0], args))
+    return jax.tree.map(lambda x: jnp.asarray(x)[None], out)
+
+  one.__name__ = one.__qualname__ = getattr(fn, "__name__", "one")  # jit(epoch) in logs
+  return one
 
 
 def seed_keys(cfg: TrainConfig) -> jax.Array:

@@ -122,3 +122,33 @@ def test_race_rejects_an_empty_run(tmp_path):
   _metrics(tmp_path / "metrics.csv", [])
   with pytest.raises(SystemExit, match="no rows for seed 0"):
     race.ours(tmp_path, 0.95)
+
+
+def test_race_clocks_from_process_start_and_without_compiling(tmp_path):
+  # Ours hits 0.95 at wall 7.0 s of run.train; its log says 3.5 s compiling, 1.5 s start-up.
+  _metrics(tmp_path / "metrics.csv", [(0, 0, 0, 4.0, 0.0, 0.2), (1, 0, 100, 7.0, 1.0, 0.96)])
+  log = tmp_path / "train.txt"
+  log.write_text(
+    "compiled in 3.5 s (cpu, 1 device(s))\n"
+    "compile 3.5 s, training 1.0 s, evaluation 1.0 s, logging, checkpoints and export 0.1 s, "
+    "total 9.0 s (start-up 1.5 s)\n"
+  )
+  r = race.ours(tmp_path, 0.95, log)
+  assert r["time_to_target_s"] == 7.0
+  assert r["time_to_target_from_process_start_s"] == pytest.approx(8.5)
+  assert r["time_to_target_without_compile_s"] == pytest.approx(5.0)  # 7.0 + 1.5 - 3.5
+  # Brax: hit at 17.0 s of ppo.train, 19.0 s of the process, 12.0 s of it compiling.
+  rows = [
+    {"step": 0, "wall_s": 3.0, "process_s": 5.0, "compile_s": 2.5, "eval_success": 0.5},
+    {"step": 1000, "wall_s": 17.0, "process_s": 19.0, "compile_s": 12.0, "eval_success": 0.97},
+  ]
+  for row in rows:
+    row.update(training_sps=float("nan"), training_walltime_s=float("nan"))
+  (tmp_path / "brax.json").write_text(json.dumps({"log": rows}))
+  b = race.brax(tmp_path / "brax.json", 0.95)
+  assert b["time_to_target_from_process_start_s"] == 19.0
+  assert b["time_to_target_without_compile_s"] == pytest.approx(7.0)  # 19.0 - 12.0
+  # A log that is not a finished train.py run's is refused with what was expected.
+  log.write_text("compiled in 3.5 s\n")
+  with pytest.raises(SystemExit, match="start-up"):
+    race.ours(tmp_path, 0.95, log)

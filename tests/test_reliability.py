@@ -594,7 +594,7 @@ def _template(cfg):
   from regrasp_mjx import training
 
   trainer = training.make_trainer(cfg)
-  return jax.eval_shape(jax.vmap(trainer.init), training.seed_keys(cfg))
+  return jax.eval_shape(training.over_seeds(trainer.init, cfg.seeds), training.seed_keys(cfg))
 
 
 @pytest.fixture(scope="module")

@@ -63,8 +63,8 @@ def test_gail_learns_and_seeds_differ(gail_two_seeds):
 def test_bc_learns_from_demos(tmp_path):
   cfg = tiny("bc", epochs=4)
   trainer = training.make_trainer(cfg)
-  ts0 = jax.jit(jax.vmap(trainer.init))(training.seed_keys(cfg))
-  ev = jax.jit(jax.vmap(trainer.evaluate))
+  ts0 = jax.jit(training.over_seeds(trainer.init, cfg.seeds))(training.seed_keys(cfg))
+  ev = jax.jit(training.over_seeds(trainer.evaluate, cfg.seeds))
   keys = jax.random.split(jax.random.PRNGKey(5), 1)
   before = float(ev(ts0, keys)["eval/success"][0])
   res = run.train(cfg, tmp_path, progress=False, log=lambda *_: None)
@@ -115,7 +115,7 @@ def test_corrupt_checkpoint_falls_back(tmp_path, capsys):
   data[len(data) // 2] ^= 0xFF
   ckpts[-1].write_bytes(bytes(data))
   trainer = training.make_trainer(cfg)
-  template = jax.eval_shape(jax.vmap(trainer.init), training.seed_keys(cfg))
+  template = jax.eval_shape(training.over_seeds(trainer.init, cfg.seeds), training.seed_keys(cfg))
   warnings = []
   ts, record, path = checkpoint.load_latest(tmp_path / "checkpoints", template, warnings.append)
   assert path == ckpts[0] and record["epoch"] == 1
@@ -189,3 +189,19 @@ def test_presets_per_algorithm_through_train_py():
     train.parse(["--preset", "gpu", "--algo", "ppo", "--ppo.learning-rate", "3e-4"])
   )
   assert cfg.ppo.learning_rate == 3e-4 and cfg.ppo.num_minibatches == 8
+
+
+def test_over_seeds_indexes_one_seed_and_maps_several():
+  def f(tree, key):
+    noise = jax.random.normal(key, tree["x"].shape)
+    return {"y": tree["x"] * 2 + noise, "n": tree["n"] + 1, "const": 0.5}
+
+  for seeds in (1, 3):
+    tree = {"x": np.arange(seeds * 4.0).reshape(seeds, 4), "n": np.arange(seeds)}
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    got = jax.jit(training.over_seeds(f, seeds))(tree, keys)
+    want = jax.jit(jax.vmap(f))(tree, keys)
+    for k in want:
+      assert np.shape(got[k]) == np.shape(want[k]) and got[k].dtype == want[k].dtype, k
+      np.testing.assert_allclose(got[k], want[k], rtol=1e-6)
+  assert training.over_seeds(f, 1).__name__ == "f"  # the programs keep their names in logs

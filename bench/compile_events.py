@@ -1,0 +1,66 @@
+"""JAX's compile events of one ``train.py`` run: where its start-up time goes before training.
+
+Runs ``train.py`` in this process with the arguments given (all of them passed through) and
+listens to JAX's monitoring events: tracing (``jaxpr_trace_duration``), lowering to MLIR
+(``jaxpr_to_mlir_module_duration``) and XLA's compilation (``backend_compile_duration``). Prints
+each event of 0.3 s or more as it happens (seconds since this script started, the program's
+name), then the totals. Compilations run concurrently in train.py, so the totals can exceed the
+wall-clock time they took.
+
+  python bench/compile_events.py --preset gpu --algo ppo --num-envs 64 --epochs 1 \\
+      --eval-envs 16 --out /tmp/run_ce --cache /tmp/cache_ce
+"""
+
+from __future__ import annotations
+
+import time
+
+_T0 = time.perf_counter()
+
+import collections  # noqa: E402
+import pathlib  # noqa: E402
+import runpy  # noqa: E402
+import sys  # noqa: E402
+
+import jax  # noqa: E402
+
+EVENTS = (
+  "/jax/core/compile/jaxpr_trace_duration",
+  "/jax/core/compile/jaxpr_to_mlir_module_duration",
+  "/jax/core/compile/backend_compile_duration",
+)
+
+
+def main() -> int:
+  total = collections.defaultdict(float)
+  count = collections.Counter()
+
+  def on_duration(event, duration, **kwargs):
+    if event not in EVENTS:
+      return
+    total[event] += duration
+    count[event] += 1
+    if duration >= 0.3:
+      name = event.rsplit("/", 1)[-1].removesuffix("_duration")
+      print(
+        f"  t={time.perf_counter() - _T0:6.1f} s  {name:22} {duration:6.2f} s  "
+        f"{kwargs.get('fun_name', '')}",
+        flush=True,
+      )
+
+  jax.monitoring.register_event_duration_secs_listener(on_duration)
+  train = pathlib.Path(__file__).resolve().parent.parent / "train.py"
+  sys.argv = [str(train), *sys.argv[1:]]
+  rc = 0
+  try:
+    runpy.run_path(str(train), run_name="__main__")
+  except SystemExit as e:
+    rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+  for event in EVENTS:
+    print(f"{event}: {total[event]:.2f} s over {count[event]} events")
+  print(f"this process: {time.perf_counter() - _T0:.1f} s")
+  return rc
+
+
+if __name__ == "__main__":
+  sys.exit(main())
