@@ -30,6 +30,12 @@ def main():
   p.add_argument("--algo", default="ppo", choices=["gail", "ppo"])
   p.add_argument("--num-envs", type=int, default=None, help="default: the preset's")
   p.add_argument("--repeats", type=int, default=3)
+  p.add_argument(
+    "--programs",
+    nargs="+",
+    default=["epoch", "evaluate", "sim"],
+    choices=["epoch", "evaluate", "sim"],
+  )
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
   if args.repeats < 1:
@@ -57,6 +63,7 @@ def main():
 
   programs = {"epoch": (trainer.epoch, (ts,)), "evaluate": (trainer.evaluate, (ts, eval_keys))}
   programs["sim"] = (sim, (ts,))
+  programs = {k: programs[k] for k in args.programs}
   # Indexed first: the first trace in a process pays one-time costs that the second reuses, so
   # this order favours vmap's lowering times, not the indexed form's.
   forms = {"indexed": lambda f: training.over_seeds(f, 1), "vmap": jax.vmap}

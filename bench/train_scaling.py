@@ -35,7 +35,7 @@ import jax
 
 def _programs(cfg, profile: bool):
   """(name, lowered) for the sim, rollout (when profile) and epoch programs of cfg."""
-  from regrasp_mjx import training
+  from regrasp_mjx import run, training
 
   trainer = training.make_trainer(cfg)
   env, s, n = trainer.env, cfg.seeds, cfg.num_envs
@@ -71,14 +71,14 @@ def _programs(cfg, profile: bool):
 
   out = [("sim", jax.jit(sim).lower(jax.random.PRNGKey(0)), lambda: (jax.random.PRNGKey(1),))]
   if profile:
-    low = jax.jit(jax.vmap(rollouts)).lower(state)
+    low = jax.jit(run.over_seeds(rollouts, cfg)).lower(state)
     out.append(("rollout", low, lambda: (state,)))
   holder = {"ts": jax.tree.map(lambda x: x.copy(), state)}  # the epoch donates its own copy
 
   def epoch_args():
     return (holder["ts"],)
 
-  low = jax.jit(jax.vmap(epoch), donate_argnums=0).lower(state)
+  low = jax.jit(run.over_seeds(epoch, cfg), donate_argnums=0).lower(state)
   out.append(("epoch", low, epoch_args))
   return out, holder
 

@@ -78,6 +78,20 @@ class RunResult:
   """Seconds of the host loop's own work: logging, checkpoints, the plot and the export."""
 
 
+def over_seeds(fn, cfg: TrainConfig):
+  """``fn`` (the training epoch, or a rollout) over the state's seed axis, in the form that ran
+  fastest (BENCHMARKS.md "Compiling: the seed axis").
+
+  One seed is indexed (``training.over_seeds``): faster to trace and compile, and on the 2-core
+  CPU from 128 environments on its physics ran 1.8-2.5x faster than under ``jax.vmap`` over the
+  size-1 axis. At 64 environments or fewer on the CPU the vmapped physics ran 1.25x faster, so
+  small CPU batches (the cpu preset's) keep ``jax.vmap``.
+  """
+  if cfg.seeds == 1 and jax.default_backend() == "cpu" and cfg.num_envs <= 64:
+    return jax.vmap(fn)
+  return training.over_seeds(fn, cfg.seeds)
+
+
 def compile_fns(trainer: training.Trainer, state):
   """AOT-compiles epoch (donating its state) and evaluate for ``state``'s shapes and shardings.
 
@@ -108,9 +122,7 @@ def compile_fns(trainer: training.Trainer, state):
   seeds = trainer.cfg.seeds
   with ThreadPoolExecutor(2) as pool:
     # The epoch compiles while the evaluation is traced (tracing holds the GIL, XLA does not).
-    # The epoch stays under vmap even for one seed: indexed instead, its physics ran 20-25%
-    # slower on the CPU (BENCHMARKS.md "Compiling: the seed axis"); the evaluation ran faster.
-    lo = jax.jit(jax.vmap(trainer.epoch), donate_argnums=0).lower(spec)
+    lo = jax.jit(over_seeds(trainer.epoch, trainer.cfg), donate_argnums=0).lower(spec)
     epoch = pool.submit(lo.compile)
     lo = jax.jit(training.over_seeds(trainer.evaluate, seeds)).lower(spec, keys)
     evaluate = pool.submit(lo.compile)
