@@ -163,7 +163,7 @@ def main():
       jax.jit(training.over_seeds(trainer.init, cfg.seeds))(training.seed_keys(cfg))
     )
     t0 = time.perf_counter()
-    compiled = jax.jit(run.over_seeds(trainer.epoch, cfg), donate_argnums=0).lower(ts).compile()
+    compiled = jax.jit(run.map_seeds(trainer.epoch, cfg), donate_argnums=0).lower(ts).compile()
     compile_s = time.perf_counter() - t0
     text = compiled.as_text()
     module = re.match(r"HloModule (\S+?),", text).group(1)

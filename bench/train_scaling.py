@@ -71,14 +71,14 @@ def _programs(cfg, profile: bool):
 
   out = [("sim", jax.jit(sim).lower(jax.random.PRNGKey(0)), lambda: (jax.random.PRNGKey(1),))]
   if profile:
-    low = jax.jit(run.over_seeds(rollouts, cfg)).lower(state)
+    low = jax.jit(run.map_seeds(rollouts, cfg)).lower(state)
     out.append(("rollout", low, lambda: (state,)))
   holder = {"ts": jax.tree.map(lambda x: x.copy(), state)}  # the epoch donates its own copy
 
   def epoch_args():
     return (holder["ts"],)
 
-  low = jax.jit(run.over_seeds(epoch, cfg), donate_argnums=0).lower(state)
+  low = jax.jit(run.map_seeds(epoch, cfg), donate_argnums=0).lower(state)
   out.append(("epoch", low, epoch_args))
   return out, holder
 

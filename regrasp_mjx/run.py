@@ -78,7 +78,7 @@ class RunResult:
   """Seconds of the host loop's own work: logging, checkpoints, the plot and the export."""
 
 
-def over_seeds(fn, cfg: TrainConfig):
+def map_seeds(fn, cfg: TrainConfig):
   """``fn`` (the training epoch, or a rollout) over the state's seed axis, in the form that ran
   fastest (BENCHMARKS.md "Compiling: the seed axis").
 
@@ -119,12 +119,11 @@ def compile_fns(trainer: training.Trainer, state):
     state,
   )
   keys = jax.ShapeDtypeStruct((trainer.cfg.seeds, 2), np.uint32)
-  seeds = trainer.cfg.seeds
   with ThreadPoolExecutor(2) as pool:
     # The epoch compiles while the evaluation is traced (tracing holds the GIL, XLA does not).
-    lo = jax.jit(over_seeds(trainer.epoch, trainer.cfg), donate_argnums=0).lower(spec)
+    lo = jax.jit(map_seeds(trainer.epoch, trainer.cfg), donate_argnums=0).lower(spec)
     epoch = pool.submit(lo.compile)
-    lo = jax.jit(training.over_seeds(trainer.evaluate, seeds)).lower(spec, keys)
+    lo = jax.jit(training.over_seeds(trainer.evaluate, trainer.cfg.seeds)).lower(spec, keys)
     evaluate = pool.submit(lo.compile)
     epoch, evaluate = epoch.result(), evaluate.result()
   _COMPILED[key] = (epoch, evaluate)

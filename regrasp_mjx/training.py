@@ -413,7 +413,7 @@ def over_seeds(fn: Callable, seeds: int) -> Callable:
   Several seeds: ``jax.vmap``. One seed: the axis is indexed away and put back, the same
   computation without vmap's batching pass, which for the physics' nested while loops costs more
   than tracing them (2-core CPU, gpu preset's PPO: tracing the evaluation 6.7 -> 2.4 s). The
-  compiled code differs, and so does its speed (``run.over_seeds`` picks the form per batch;
+  compiled code differs, and so does its speed (``run.map_seeds`` picks the form per batch;
   BENCHMARKS.md "Compiling: the seed axis").
   """
   if seeds > 1:

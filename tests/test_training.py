@@ -205,3 +205,17 @@ def test_over_seeds_indexes_one_seed_and_maps_several():
       assert np.shape(got[k]) == np.shape(want[k]) and got[k].dtype == want[k].dtype, k
       np.testing.assert_allclose(got[k], want[k], rtol=1e-6)
   assert training.over_seeds(f, 1).__name__ == "f"  # the programs keep their names in logs
+
+
+def test_map_seeds_keeps_vmap_only_for_small_cpu_batches():
+  # The form run.train compiles the epoch in (BENCHMARKS.md "Compiling: the seed axis"): the
+  # indexed form squeezes the seed axis away, vmap's batches the sum over it instead.
+  def indexed(cfg):
+    jaxpr = jax.make_jaxpr(run.map_seeds(lambda x: x.sum(), cfg))(np.ones((cfg.seeds, 3)))
+    return "squeeze" in str(jaxpr)
+
+  small = TrainConfig.cpu()
+  assert small.num_envs <= 64 and small.seeds == 1
+  assert indexed(small) == (jax.default_backend() != "cpu")  # vmap for small CPU batches only
+  assert indexed(dataclasses.replace(small, num_envs=128))
+  assert not indexed(dataclasses.replace(small, num_envs=128, seeds=2))
