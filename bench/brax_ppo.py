@@ -25,11 +25,6 @@ import statistics
 import time
 
 _PROCESS_T0 = time.perf_counter()
-COMPILE_EVENTS = (
-  "/jax/core/compile/jaxpr_trace_duration",
-  "/jax/core/compile/jaxpr_to_mlir_module_duration",
-  "/jax/core/compile/backend_compile_duration",
-)
 
 
 def main():
@@ -62,18 +57,11 @@ def main():
 
   import jax
 
-  from regrasp_mjx import brax_adapter, io
+  from regrasp_mjx import brax_adapter, cmdline, io
   from regrasp_mjx.config import EnvConfig
 
   brax_adapter.install_device_put_replicated()
-  compiling = {"s": 0.0, "n": 0}
-
-  def on_duration(event, duration, **_):
-    if event in COMPILE_EVENTS:
-      compiling["s"] += duration
-      compiling["n"] += event == COMPILE_EVENTS[-1]
-
-  jax.monitoring.register_event_duration_secs_listener(on_duration)
+  compiling = cmdline.compile_clock()
   from brax.training.agents.ppo import networks as ppo_networks
   from brax.training.agents.ppo import train as ppo
 
@@ -93,7 +81,7 @@ def main():
         "wall_s": time.perf_counter() - t0,
         "process_s": time.perf_counter() - _PROCESS_T0,
         "compile_s": compiling["s"],
-        "compiles": compiling["n"],
+        "compiles": compiling["compiles"],
         "eval_success": float(metrics.get("eval/episode_success", float("nan"))),
         # Brax's own timing of its training epochs (evaluations excluded; the first includes
         # compiling the training step) and of its evaluations.
@@ -163,7 +151,7 @@ def main():
     "time_to_target_from_process_start_s": hit["process_s"] if hit else None,
     "compile_s_before_target": hit["compile_s"] if hit else None,
     "compile_s": compiling["s"],
-    "compiles": compiling["n"],
+    "compiles": compiling["compiles"],
     "steps_to_target": hit["step"] if hit else None,
     "best_eval_success": max(r["eval_success"] for r in log) if log else None,
     "peak_device_bytes": (getattr(jax.devices()[0], "memory_stats", lambda: None)() or {}).get(

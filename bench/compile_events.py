@@ -17,38 +17,23 @@ import time
 
 _T0 = time.perf_counter()
 
-import collections  # noqa: E402
 import pathlib  # noqa: E402
 import runpy  # noqa: E402
 import sys  # noqa: E402
 
-import jax  # noqa: E402
-
-EVENTS = (
-  "/jax/core/compile/jaxpr_trace_duration",
-  "/jax/core/compile/jaxpr_to_mlir_module_duration",
-  "/jax/core/compile/backend_compile_duration",
-)
+from regrasp_mjx import cmdline  # noqa: E402
 
 
 def main() -> int:
-  total = collections.defaultdict(float)
-  count = collections.Counter()
-
-  def on_duration(event, duration, **kwargs):
-    if event not in EVENTS:
-      return
-    total[event] += duration
-    count[event] += 1
+  def show(event, duration, fun_name):
     if duration >= 0.3:
       name = event.rsplit("/", 1)[-1].removesuffix("_duration")
       print(
-        f"  t={time.perf_counter() - _T0:6.1f} s  {name:22} {duration:6.2f} s  "
-        f"{kwargs.get('fun_name', '')}",
+        f"  t={time.perf_counter() - _T0:6.1f} s  {name:22} {duration:6.2f} s  {fun_name}",
         flush=True,
       )
 
-  jax.monitoring.register_event_duration_secs_listener(on_duration)
+  clock = cmdline.compile_clock(show)
   train = pathlib.Path(__file__).resolve().parent.parent / "train.py"
   sys.argv = [str(train), *sys.argv[1:]]
   rc = 0
@@ -56,9 +41,9 @@ def main() -> int:
     runpy.run_path(str(train), run_name="__main__")
   except SystemExit as e:
     rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-  for event in EVENTS:
-    print(f"{event}: {total[event]:.2f} s over {count[event]} events")
-  print(f"this process: {time.perf_counter() - _T0:.1f} s")
+  for event in cmdline.COMPILE_EVENTS:
+    print(f"{event}: {clock[event]:.2f} s")
+  print(f"{clock['compiles']} compilations; this process: {time.perf_counter() - _T0:.1f} s")
   return rc
 
 

@@ -150,7 +150,7 @@ def main():
 
   from jax.profiler import ProfileData
 
-  from regrasp_mjx import io, run, training
+  from regrasp_mjx import io, training
   from regrasp_mjx.config import PRESETS
 
   results = []
@@ -163,7 +163,11 @@ def main():
       jax.jit(training.over_seeds(trainer.init, cfg.seeds))(training.seed_keys(cfg))
     )
     t0 = time.perf_counter()
-    compiled = jax.jit(run.map_seeds(trainer.epoch, cfg), donate_argnums=0).lower(ts).compile()
+    compiled = (
+      jax.jit(training.over_seeds(trainer.epoch, cfg.seeds, cfg.num_envs), donate_argnums=0)
+      .lower(ts)
+      .compile()
+    )
     compile_s = time.perf_counter() - t0
     text = compiled.as_text()
     module = re.match(r"HloModule (\S+?),", text).group(1)

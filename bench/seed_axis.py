@@ -41,6 +41,8 @@ def main():
   if args.repeats < 1:
     p.error(f"--repeats must be >= 1, got {args.repeats}")
 
+  from train_scaling import random_steps  # bench/, this script's folder
+
   from regrasp_mjx import io, training
   from regrasp_mjx.config import PRESETS
 
@@ -51,15 +53,10 @@ def main():
   trainer = training.make_trainer(cfg)
   ts = jax.block_until_ready(jax.jit(jax.vmap(trainer.init))(training.seed_keys(cfg)))
   eval_keys = jax.random.split(jax.random.PRNGKey(5), 1)
-  env, n, steps = trainer.env, cfg.num_envs, cfg.unroll_length * cfg.updates_per_epoch
+  env, steps = trainer.env, cfg.unroll_length * cfg.updates_per_epoch
 
   def sim(ts):
-    def body(st, k):
-      a = jax.random.randint(k, (n,), 0, 3)
-      nst, stepped = jax.vmap(env.step_autoreset)(st, a, jax.random.split(k, n))
-      return nst, stepped.reward.mean()
-
-    return jax.lax.scan(body, ts.env_state, jax.random.split(ts.key, steps))
+    return random_steps(env, ts.env_state, ts.key, steps)
 
   programs = {"epoch": (trainer.epoch, (ts,)), "evaluate": (trainer.evaluate, (ts, eval_keys))}
   programs["sim"] = (sim, (ts,))
@@ -89,7 +86,7 @@ def main():
     r["runs_s"] = runs[r["program"], r["form"]]
   device = jax.devices()[0]
   print(
-    f"\ndevice: {device.device_kind} ({device.platform}), {args.preset} preset, {args.algo}, {n} envs"
+    f"\ndevice: {device.device_kind} ({device.platform}), {args.preset} preset, {args.algo}, {cfg.num_envs} envs"
   )
   print(f"{'program':9} {'form':8} {'lower s':>8} {'compile s':>9} {'run s':>8}")
   for r in rows:
@@ -104,7 +101,7 @@ def main():
         "jax": jax.__version__,
         "preset": args.preset,
         "algo": args.algo,
-        "num_envs": n,
+        "num_envs": cfg.num_envs,
         "repeats": args.repeats,
         "rows": rows,
       },

@@ -33,9 +33,23 @@ from concurrent.futures import ThreadPoolExecutor
 import jax
 
 
+def random_steps(env, state, key, steps: int):
+  """The environment as training steps it, without a network: ``steps`` auto-resetting steps of
+  the batch ``state`` [B, ...] under uniform random actions. (final state, mean reward per step)."""
+  b = state.obs.shape[0]
+
+  def body(st, k):
+    k_act, k_reset = jax.random.split(k)
+    a = jax.random.randint(k_act, (b,), 0, 3)
+    nst, stepped = jax.vmap(env.step_autoreset)(st, a, jax.random.split(k_reset, b))
+    return nst, stepped.reward.mean()
+
+  return jax.lax.scan(body, state, jax.random.split(key, steps))
+
+
 def _programs(cfg, profile: bool):
   """(name, lowered) for the sim, rollout (when profile) and epoch programs of cfg."""
-  from regrasp_mjx import run, training
+  from regrasp_mjx import training
 
   trainer = training.make_trainer(cfg)
   env, s, n = trainer.env, cfg.seeds, cfg.num_envs
@@ -44,17 +58,7 @@ def _programs(cfg, profile: bool):
   state = jax.block_until_ready(state)
 
   def sim(key):
-    # The environment as training steps it (auto-reset included), random actions, no network.
-    b = s * n
-    state = jax.vmap(env.reset)(jax.random.split(key, b))
-
-    def body(st, k):
-      k_act, k_reset = jax.random.split(k)
-      a = jax.random.randint(k_act, (b,), 0, 3)
-      nst, stepped = jax.vmap(env.step_autoreset)(st, a, jax.random.split(k_reset, b))
-      return nst, stepped.reward.mean()
-
-    st, r = jax.lax.scan(body, state, jax.random.split(key, steps))
+    st, r = random_steps(env, jax.vmap(env.reset)(jax.random.split(key, s * n)), key, steps)
     return r.mean() + 0 * st.obs.sum()
 
   def rollouts(ts):
@@ -71,14 +75,14 @@ def _programs(cfg, profile: bool):
 
   out = [("sim", jax.jit(sim).lower(jax.random.PRNGKey(0)), lambda: (jax.random.PRNGKey(1),))]
   if profile:
-    low = jax.jit(run.map_seeds(rollouts, cfg)).lower(state)
+    low = jax.jit(training.over_seeds(rollouts, s, n)).lower(state)
     out.append(("rollout", low, lambda: (state,)))
   holder = {"ts": jax.tree.map(lambda x: x.copy(), state)}  # the epoch donates its own copy
 
   def epoch_args():
     return (holder["ts"],)
 
-  low = jax.jit(run.map_seeds(epoch, cfg), donate_argnums=0).lower(state)
+  low = jax.jit(training.over_seeds(epoch, s, n), donate_argnums=0).lower(state)
   out.append(("epoch", low, epoch_args))
   return out, holder
 

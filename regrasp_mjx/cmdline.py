@@ -4,7 +4,7 @@ argparse's own errors (an unknown flag, an invalid choice, a missing argument) p
 block first, which for ``train.py`` runs to a hundred lines; ``Parser`` prints only the error
 line, as the commands do for the errors they find themselves. Standard library only, so the
 deployment package uses it too. ``preload`` and ``use_compilation_cache`` are the
-commands' other start-up helpers.
+commands' other start-up helpers; ``compile_clock`` is the benchmarks' count of JAX's compiling.
 """
 
 from __future__ import annotations
@@ -32,6 +32,37 @@ def use_compilation_cache(path: pathlib.Path) -> None:
   path.mkdir(parents=True, exist_ok=True)
   jax.config.update("jax_compilation_cache_dir", str(path))
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+COMPILE_EVENTS = (
+  "/jax/core/compile/jaxpr_trace_duration",
+  "/jax/core/compile/jaxpr_to_mlir_module_duration",
+  "/jax/core/compile/backend_compile_duration",
+)
+"""JAX's monitoring events of tracing, lowering to MLIR and XLA's compilation, in that order."""
+
+
+def compile_clock(on_event=None) -> dict:
+  """Sums, from now on, the seconds of JAX's ``COMPILE_EVENTS`` and counts its compilations.
+
+  Returns the live totals ``{"s": seconds, "compiles": n, EVENT: seconds, ...}``; ``on_event``
+  (event, seconds, fun_name) is called for each event as well. jax is imported here.
+  """
+  import jax
+
+  clock = {"s": 0.0, "compiles": 0, **dict.fromkeys(COMPILE_EVENTS, 0.0)}
+
+  def listener(event, duration, **kwargs):
+    if event not in COMPILE_EVENTS:
+      return
+    clock["s"] += duration
+    clock[event] += duration
+    clock["compiles"] += event == COMPILE_EVENTS[-1]
+    if on_event is not None:
+      on_event(event, duration, kwargs.get("fun_name", ""))
+
+  jax.monitoring.register_event_duration_secs_listener(listener)
+  return clock
 
 
 def preload(*modules: str) -> threading.Thread:

@@ -78,20 +78,6 @@ class RunResult:
   """Seconds of the host loop's own work: logging, checkpoints, the plot and the export."""
 
 
-def map_seeds(fn, cfg: TrainConfig):
-  """``fn`` (the training epoch, or a rollout) over the state's seed axis, in the form that ran
-  fastest (BENCHMARKS.md "Compiling: the seed axis").
-
-  One seed is indexed (``training.over_seeds``): faster to trace and compile, and on the 2-core
-  CPU from 128 environments on its physics ran 1.8-2.5x faster than under ``jax.vmap`` over the
-  size-1 axis. At 64 environments or fewer on the CPU the vmapped physics ran 1.25x faster, so
-  small CPU batches (the cpu preset's) keep ``jax.vmap``.
-  """
-  if cfg.seeds == 1 and jax.default_backend() == "cpu" and cfg.num_envs <= 64:
-    return jax.vmap(fn)
-  return training.over_seeds(fn, cfg.seeds)
-
-
 def compile_fns(trainer: training.Trainer, state):
   """AOT-compiles epoch (donating its state) and evaluate for ``state``'s shapes and shardings.
 
@@ -119,12 +105,13 @@ def compile_fns(trainer: training.Trainer, state):
     state,
   )
   keys = jax.ShapeDtypeStruct((trainer.cfg.seeds, 2), np.uint32)
+  cfg = trainer.cfg
   with ThreadPoolExecutor(2) as pool:
     # The epoch compiles while the evaluation is traced (tracing holds the GIL, XLA does not).
-    lo = jax.jit(map_seeds(trainer.epoch, trainer.cfg), donate_argnums=0).lower(spec)
-    epoch = pool.submit(lo.compile)
-    lo = jax.jit(training.over_seeds(trainer.evaluate, trainer.cfg.seeds)).lower(spec, keys)
-    evaluate = pool.submit(lo.compile)
+    epoch_fn = training.over_seeds(trainer.epoch, cfg.seeds, cfg.num_envs)
+    epoch = pool.submit(jax.jit(epoch_fn, donate_argnums=0).lower(spec).compile)
+    evaluate_fn = training.over_seeds(trainer.evaluate, cfg.seeds, cfg.eval_envs)
+    evaluate = pool.submit(jax.jit(evaluate_fn).lower(spec, keys).compile)
     epoch, evaluate = epoch.result(), evaluate.result()
   _COMPILED[key] = (epoch, evaluate)
   return epoch, evaluate, time.perf_counter() - t0

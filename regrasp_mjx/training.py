@@ -407,16 +407,19 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
   )
 
 
-def over_seeds(fn: Callable, seeds: int) -> Callable:
-  """``fn`` over a leading seed axis of every argument and result.
+def over_seeds(fn: Callable, seeds: int, batch: int | None = None) -> Callable:
+  """``fn`` over a leading seed axis of every argument and result, in the form that ran fastest.
 
   Several seeds: ``jax.vmap``. One seed: the axis is indexed away and put back, the same
   computation without vmap's batching pass, which for the physics' nested while loops costs more
   than tracing them (2-core CPU, gpu preset's PPO: tracing the evaluation 6.7 -> 2.4 s). The
-  compiled code differs, and so does its speed (``run.map_seeds`` picks the form per batch;
-  BENCHMARKS.md "Compiling: the seed axis").
+  compiled programs differ in speed too: on the 2-core CPU, physics over ``batch`` environments
+  ran 1.8-2.5x faster indexed from 128 environments on, and 1.25x faster under vmap at 64, so a
+  one-seed program of 64 or fewer environments on the CPU stays under vmap (BENCHMARKS.md
+  "Compiling: the seed axis"). ``batch`` None: indexed (programs without a batch of physics).
   """
-  if seeds > 1:
+  small_cpu = batch is not None and batch <= 64 and jax.default_backend() == "cpu"
+  if seeds > 1 or small_cpu:
     return jax.vmap(fn)
 
   def one(*args):

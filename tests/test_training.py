@@ -207,11 +207,13 @@ def test_over_seeds_indexes_one_seed_and_maps_several():
   assert training.over_seeds(f, 1).__name__ == "f"  # the programs keep their names in logs
 
 
-def test_map_seeds_keeps_vmap_only_for_small_cpu_batches():
-  # The form run.train compiles the epoch in (BENCHMARKS.md "Compiling: the seed axis"): the
+def test_over_seeds_keeps_vmap_only_for_small_cpu_batches():
+  # The form run.train compiles the epoch and the evaluation in (BENCHMARKS.md "Compiling: the seed axis"): the
   # indexed form squeezes the seed axis away, vmap's batches the sum over it instead.
   def indexed(cfg):
-    jaxpr = jax.make_jaxpr(run.map_seeds(lambda x: x.sum(), cfg))(np.ones((cfg.seeds, 3)))
+    jaxpr = jax.make_jaxpr(training.over_seeds(lambda x: x.sum(), cfg.seeds, cfg.num_envs))(
+      np.ones((cfg.seeds, 3))
+    )
     return "squeeze" in str(jaxpr)
 
   small = TrainConfig.cpu()
