@@ -83,6 +83,12 @@ def parse(argv=None) -> argparse.Namespace:
   p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("eval_out"), help="output folder")
   p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
   p.add_argument("--cache", type=pathlib.Path, default=DEFAULT_CACHE, help="JAX compilation cache")
+  p.add_argument(
+    "--xla-autotune",
+    action="store_true",
+    help="let XLA autotune GPU kernels and fuse GEMMs with Triton (its own default): compiles "
+    "longer, may run a few percent faster; off, XLA_FLAGS gets cmdline.FAST_COMPILE_FLAGS",
+  )
   return p.parse_args(argv)
 
 
@@ -193,6 +199,8 @@ def main(argv=None) -> int:
 
   if not args.no_plots:
     cmdline.preload("matplotlib.pyplot")  # while the programs load and run
+  if not args.xla_autotune:
+    cmdline.fast_gpu_compile()
   import jax
 
   cmdline.use_compilation_cache(args.cache)

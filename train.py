@@ -58,6 +58,12 @@ def parse(argv=None):
   p.add_argument("--resume", type=pathlib.Path, default=None, help="continue a run folder")
   p.add_argument("--no-progress", action="store_true", help="no progress bar")
   p.add_argument("--cache", type=pathlib.Path, default=DEFAULT_CACHE, help="JAX compilation cache")
+  p.add_argument(
+    "--xla-autotune",
+    action="store_true",
+    help="let XLA autotune GPU kernels and fuse GEMMs with Triton (its own default): compiles "
+    "longer, may run a few percent faster; off, XLA_FLAGS gets cmdline.FAST_COMPILE_FLAGS",
+  )
   cli.add_config_flags(p, skip={"algo", "preset"})
   return p.parse_args(argv)
 
@@ -123,6 +129,8 @@ def main(argv=None) -> int:
     print(f"error: {e}", file=sys.stderr)
     return 2
 
+  if not args.xla_autotune:
+    cmdline.fast_gpu_compile()
   import jax
 
   cmdline.use_compilation_cache(args.cache)

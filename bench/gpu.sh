@@ -18,7 +18,7 @@ shift || true
 ppo_timed() {
   local name=$1 limit=$2; shift 2
   local t0; t0=$(date +%s.%N)
-  timeout "$limit" python3 train.py --preset gpu --algo ppo --no-progress "$@" ${PPO_ENV:-} \
+  XLA_FLAGS="${PPO_XLA:-${XLA_FLAGS:-}}" timeout "$limit" python3 train.py --preset gpu --algo ppo --no-progress "$@" ${PPO_ENV:-} \
     --out "/tmp/run_ppo_$name" --cache "/tmp/jaxcache_${name}_$RANDOM" 2>&1 | grep --line-buffered -v warp
   python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')"
   cp "/tmp/run_ppo_$name/metrics.csv" "$out/metrics_ppo_$name.csv"
@@ -132,6 +132,23 @@ for f in sorted(glob.glob(f"{sys.argv[1]}/m_ppo_lr_*.csv")):
     print(os.path.basename(f)[9:-4], "seed", s, " ".join(ev))
 PY
       ;;
+    compile_flags)
+      # The race's regrasp_mjx PPO run (seed 0, to 0.95, empty cache) under each of FLAG_SETS
+      # (';'-separated XLA_FLAGS; the first, empty, is the default), through bench/compile_events.py:
+      # JAX's trace, lowering and compile events per program, then train.py's own timings.
+      IFS=';' read -ra sets <<< "${FLAG_SETS:-;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_llvm_disable_expensive_passes=true;--xla_gpu_enable_command_buffer=}"
+      i=0
+      for f in "${sets[@]}"; do
+        i=$((i + 1))
+        echo "--- XLA_FLAGS='$f'" | tee -a "$out/log.txt"
+        t0=$(date +%s.%N)
+        XLA_FLAGS="$f" timeout ${FLAG_S:-120} python3 bench/compile_events.py --preset gpu --algo ppo --no-progress \
+          --epochs ${RACE_EPOCHS:-6} --target-success 0.95 --seed ${SEED:-0} ${PPO_ENV:-} --out "/tmp/run_flags$i" \
+          --cache "/tmp/jaxcache_flags${i}_$RANDOM" 2>&1 | grep -v warp > "/tmp/flags$i.txt"
+        python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')" >> "/tmp/flags$i.txt"
+        grep -E "backend_compile |jaxpr_trace |jaxpr_to_mlir|compiled in|^compile |eval success|compilations|process wall" "/tmp/flags$i.txt" | tee -a "$out/log.txt"
+        python3 bench/ppo_race.py --run "/tmp/run_flags$i" --log "/tmp/flags$i.txt" 2>&1 | tee -a "$out/log.txt"
+      done ;;
     ppo_solo)
       # regrasp_mjx PPO alone, as ppo_race runs it (fresh compilation cache, PPO_ENV flags), to 0.95.
       ppo_timed solo ${PPO_S:-120} --epochs ${RACE_EPOCHS:-16} --target-success 0.95 | tee -a "$out/log.txt" ;;

@@ -116,12 +116,19 @@ def main():
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--run", type=pathlib.Path, required=True, help="train.py run folder")
   p.add_argument("--log", type=pathlib.Path, default=None, help="that run's train.py output")
-  p.add_argument("--brax", type=pathlib.Path, required=True, help="bench/brax_ppo.py --out JSON")
+  p.add_argument(
+    "--brax",
+    type=pathlib.Path,
+    default=None,
+    help="bench/brax_ppo.py --out JSON (omit: ours alone)",
+  )
   p.add_argument("--target", type=float, default=0.95)
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
   rows = []
   for fn, src in ((functools.partial(ours, log=args.log), args.run), (brax, args.brax)):
+    if src is None:
+      continue
     try:
       rows.append(fn(src, args.target))
     except FileNotFoundError as e:

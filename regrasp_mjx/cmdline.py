@@ -3,14 +3,15 @@
 argparse's own errors (an unknown flag, an invalid choice, a missing argument) print a usage
 block first, which for ``train.py`` runs to a hundred lines; ``Parser`` prints only the error
 line, as the commands do for the errors they find themselves. Standard library only, so the
-deployment package uses it too. ``preload`` and ``use_compilation_cache`` are the
-commands' other start-up helpers; ``compile_clock`` is the benchmarks' count of JAX's compiling.
+deployment package uses it too. ``preload``, ``use_compilation_cache`` and
+``fast_gpu_compile`` are the commands' other start-up helpers; ``compile_clock`` is the benchmarks' count of JAX's compiling.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pathlib
 import sys
 import threading
@@ -32,6 +33,24 @@ def use_compilation_cache(path: pathlib.Path) -> None:
   path.mkdir(parents=True, exist_ok=True)
   jax.config.update("jax_compilation_cache_dir", str(path))
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+FAST_COMPILE_FLAGS = ("--xla_gpu_enable_triton_gemm=false", "--xla_gpu_autotune_level=0")
+"""XLA flags that cut a GPU compile of the training programs by about a third: no Triton GEMM
+fusions and no autotuning of kernels (H200: 23-27 s -> 16-23 s; BENCHMARKS.md). The CPU
+ignores them."""
+
+
+def fast_gpu_compile(environ=os.environ) -> str:
+  """Adds each of ``FAST_COMPILE_FLAGS`` to ``XLA_FLAGS`` unless it already sets that flag.
+
+  Call before jax starts its backend (XLA reads ``XLA_FLAGS`` once). Returns the new value.
+  """
+  flags = environ.get("XLA_FLAGS", "").split()
+  given = {f.split("=", 1)[0] for f in flags}
+  flags += [f for f in FAST_COMPILE_FLAGS if f.split("=", 1)[0] not in given]
+  environ["XLA_FLAGS"] = " ".join(flags)
+  return environ["XLA_FLAGS"]
 
 
 COMPILE_EVENTS = (

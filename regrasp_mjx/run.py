@@ -15,6 +15,7 @@ import math
 import pathlib
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import jax
@@ -78,17 +79,15 @@ class RunResult:
   """Seconds of the host loop's own work: logging, checkpoints, the plot and the export."""
 
 
-def compile_fns(trainer: training.Trainer, state):
+def compile_fns(trainer: training.Trainer, state, meanwhile=None):
   """AOT-compiles epoch (donating its state) and evaluate for ``state``'s shapes and shardings.
 
   The two programs are lowered in turn, each compiled as soon as it is lowered: XLA compiles
   outside the GIL and each program holds a full physics step, so with cores to spare the
-  evaluation's tracing and both compilations overlap.
-  Returns (epoch, evaluate, seconds).
+  evaluation's tracing and both compilations overlap. ``meanwhile()``, if given, is called once
+  both are compiling (``train`` makes its fresh state then: a small program of its own).
+  Returns (epoch, evaluate, what ``meanwhile`` returned).
   """
-  from concurrent.futures import ThreadPoolExecutor
-
-  t0 = time.perf_counter()
   # Fields that only steer the host loop do not change the programs: runs that differ only in
   # them (a resumed run, a longer one) reuse what this process already compiled.
   host_only = dict(
@@ -98,8 +97,9 @@ def compile_fns(trainer: training.Trainer, state):
     json.dumps(dataclasses.replace(trainer.cfg, **host_only).to_dict(), sort_keys=True),
     str(jax.tree.map(lambda x: (x.shape, str(x.dtype), str(getattr(x, "sharding", ""))), state)),
   )
+  extra = None
   if key in _COMPILED:
-    return (*_COMPILED[key], time.perf_counter() - t0)
+    return (*_COMPILED[key], meanwhile and meanwhile())
   spec = jax.tree.map(
     lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)),
     state,
@@ -112,9 +112,11 @@ def compile_fns(trainer: training.Trainer, state):
     epoch = pool.submit(jax.jit(epoch_fn, donate_argnums=0).lower(spec).compile)
     evaluate_fn = training.over_seeds(trainer.evaluate, cfg.seeds, cfg.eval_envs)
     evaluate = pool.submit(jax.jit(evaluate_fn).lower(spec, keys).compile)
+    if meanwhile is not None:
+      extra = meanwhile()
     epoch, evaluate = epoch.result(), evaluate.result()
   _COMPILED[key] = (epoch, evaluate)
-  return epoch, evaluate, time.perf_counter() - t0
+  return epoch, evaluate, extra
 
 
 def load_run_state(source: str | pathlib.Path):
@@ -202,11 +204,12 @@ def train(
   run_dir = pathlib.Path(out_dir)
   ckpt_dir = run_dir / "checkpoints"
   trainer = training.make_trainer(cfg)  # validates the demonstrations before any compilation
-  template = jax.eval_shape(training.over_seeds(trainer.init, cfg.seeds), training.seed_keys(cfg))
+  init = jax.jit(training.over_seeds(trainer.init, cfg.seeds))
+  template = init.eval_shape(training.seed_keys(cfg))  # traced once, for init's call too
   run_dir.mkdir(parents=True, exist_ok=True)
   io.atomic_write_json(run_dir / "config.json", cfg.to_dict())
 
-  start_epoch, rows, train_s, init_s = 0, [], 0.0, 0.0
+  start_epoch, rows, train_s = 0, [], 0.0
   found = (
     checkpoint.load_latest(ckpt_dir, template, warn=lambda m: log(f"warning: {m}"))
     if resume
@@ -217,17 +220,23 @@ def train(
     start_epoch, train_s = int(record["epoch"]), float(record.get("train_s", 0.0))
     rows = [r for r in record.get("rows", []) if r["epoch"] <= start_epoch]
     log(f"resumed from {path} at epoch {start_epoch}")
+  elif resume:
+    log(f"no valid checkpoint in {ckpt_dir}; starting from scratch")
+  # The programs are compiled for the template's shapes and shardings; a fresh state (a small
+  # program of its own: 3 s of compiling on an H200) is made while they compile.
+  spec = jax.tree.map(
+    lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh),
+    template,
+    training.batch_shardings(template),
+  )
+  t0 = time.perf_counter()
+  if found is None:
+    make = lambda: jax.block_until_ready(training.shard_batch(init(training.seed_keys(cfg))))  # noqa: E731
+    epoch_fn, evaluate, ts = compile_fns(trainer, spec, make)
   else:
-    if resume:
-      log(f"no valid checkpoint in {ckpt_dir}; starting from scratch")
-    t0 = time.perf_counter()
-    ts = jax.block_until_ready(
-      jax.jit(training.over_seeds(trainer.init, cfg.seeds))(training.seed_keys(cfg))
-    )
-    init_s = time.perf_counter() - t0
-  ts = training.shard_batch(ts)
-  epoch_fn, evaluate, compile_s = compile_fns(trainer, ts)
-  compile_s += init_s
+    epoch_fn, evaluate, _ = compile_fns(trainer, spec)
+    ts = training.shard_batch(ts)
+  compile_s = time.perf_counter() - t0
   log(
     f"compiled in {compile_s:.1f} s ({jax.devices()[0].device_kind}, {len(jax.devices())} device(s))"
   )

@@ -435,22 +435,29 @@ def seed_keys(cfg: TrainConfig) -> jax.Array:
   return jnp.stack([jax.random.PRNGKey(cfg.seed + i) for i in range(cfg.seeds)])
 
 
-def shard_batch(ts: TrainState) -> TrainState:
-  """Places the environment axis of a [seeds, envs, ...] state across the local devices.
+def batch_shardings(ts: TrainState) -> TrainState:
+  """Where ``shard_batch`` places each leaf of a [seeds, envs, ...] state (arrays or shapes).
 
-  Parameters and optimizer states are replicated; XLA then inserts the all-reduce of the
-  batch means. With one device this is a no-op placement.
+  With one device, on it; otherwise the environment axis of ``env_state`` across the local
+  devices and everything else replicated.
   """
   devices = jax.local_devices()
   if len(devices) == 1:
-    # On the device, as a fresh state is: a state loaded from a checkpoint (numpy) would
-    # otherwise key another compilation of the same programs.
-    return jax.device_put(ts, devices[0])
+    one = jax.sharding.SingleDeviceSharding(devices[0])
+    return jax.tree.map(lambda _: one, ts)
   mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
   rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
   env_sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(None, "batch"))
-  env_state = jax.tree.map(
-    lambda x: jax.device_put(x, env_sh if x.ndim >= 2 else rep), ts.env_state
-  )
-  rest = jax.tree.map(lambda x: jax.device_put(x, rep), ts.replace(env_state=None))
+  env_state = jax.tree.map(lambda x: env_sh if x.ndim >= 2 else rep, ts.env_state)
+  rest = jax.tree.map(lambda _: rep, ts.replace(env_state=None))
   return rest.replace(env_state=env_state)
+
+
+def shard_batch(ts: TrainState) -> TrainState:
+  """Places a [seeds, envs, ...] state as ``batch_shardings`` says.
+
+  Parameters and optimizer states are replicated; XLA then inserts the all-reduce of the
+  batch means. With one device the state goes on it, as a fresh state is: a state loaded from a
+  checkpoint (numpy) would otherwise key another compilation of the same programs.
+  """
+  return jax.device_put(ts, batch_shardings(ts))

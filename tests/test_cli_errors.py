@@ -168,3 +168,29 @@ def test_every_command_rejects_bad_input_in_one_line(files):
       cmd = " ".join(a.replace(str(files), "D") for a in argv[1:])
       failures.append(f"{cmd}\n  -> rc {r.returncode}, want {want!r}, stderr: {r.stderr[-800:]}")
   assert not failures, f"{len(failures)} of {len(cases)} failed:\n" + "\n".join(failures)
+
+
+def test_fast_gpu_compile_keeps_the_users_flags():
+  from regrasp_mjx import cmdline
+
+  env = {}
+  assert cmdline.fast_gpu_compile(env) == " ".join(cmdline.FAST_COMPILE_FLAGS)
+  # A flag the user set keeps the user's value; the other is added; nothing is repeated.
+  env = {"XLA_FLAGS": "--xla_gpu_autotune_level=4 --xla_force_host_platform_device_count=2"}
+  cmdline.fast_gpu_compile(env)
+  cmdline.fast_gpu_compile(env)
+  assert env["XLA_FLAGS"].split() == [
+    "--xla_gpu_autotune_level=4",
+    "--xla_force_host_platform_device_count=2",
+    "--xla_gpu_enable_triton_gemm=false",
+  ]
+
+
+def test_fast_compile_flags_are_known_to_this_xla():
+  # XLA aborts a process whose XLA_FLAGS name a flag it does not know (a renamed one, say).
+  from regrasp_mjx import cmdline
+
+  env = {**os.environ, "XLA_FLAGS": " ".join(cmdline.FAST_COMPILE_FLAGS)}
+  code = "import jax; print(jax.numpy.arange(3).sum())"
+  r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+  assert r.returncode == 0 and r.stdout.strip() == "3", r.stderr[-500:]

@@ -8,8 +8,10 @@ import csv
 import dataclasses
 import subprocess
 import sys
+import types
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -104,6 +106,27 @@ def test_resume_equals_uninterrupted(tmp_path):
   a, b = _rows(tmp_path / "a" / "metrics.csv"), _rows(tmp_path / "b" / "metrics.csv")
   keys = [k for k in a[0] if k not in ("wall_s", "train_s")]
   assert [[r[k] for k in keys] for r in a] == [[r[k] for k in keys] for r in b]
+
+
+def test_compile_fns_calls_meanwhile_once_and_returns_its_result(monkeypatch):
+  # A stand-in trainer of two tiny programs (only cfg, epoch and evaluate are used), with its
+  # own cache so no other test sees its programs.
+  monkeypatch.setattr(run, "_COMPILED", {})
+  trainer = types.SimpleNamespace(
+    cfg=tiny("ppo"),
+    epoch=lambda ts: (ts * 2.0, {"n": ts.sum()}),
+    evaluate=lambda ts, key: {"eval/success": ts.mean() + key.sum() * 0.0},
+  )
+  state = jnp.ones((1, 4))
+  calls = []
+  epoch, evaluate, made = run.compile_fns(trainer, state, lambda: calls.append(1) or "state")
+  assert made == "state" and calls == [1]
+  assert float(evaluate(state, jnp.zeros((1, 2), jnp.uint32))["eval/success"][0]) == 1.0
+  # A second call is served from the cache and still calls meanwhile.
+  again = run.compile_fns(trainer, state, lambda: "again")
+  assert again == (epoch, evaluate, "again")
+  out, m = epoch(state)
+  assert out.tolist() == [[2.0] * 4] and float(m["n"][0]) == 4.0
 
 
 def test_corrupt_checkpoint_falls_back(tmp_path, capsys):
