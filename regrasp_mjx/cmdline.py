@@ -44,8 +44,14 @@ ignores them."""
 def fast_gpu_compile(environ=os.environ) -> str:
   """Adds each of ``FAST_COMPILE_FLAGS`` to ``XLA_FLAGS`` unless it already sets that flag.
 
-  Call before jax starts its backend (XLA reads ``XLA_FLAGS`` once). Returns the new value.
+  XLA reads ``XLA_FLAGS`` once, when jax starts its backends; JAX's compilation cache keys
+  hash it at every compile. Once the backends run (``train.main`` called from a process that
+  already computed), the flags could no longer apply and would only change the cache keys, so
+  ``XLA_FLAGS`` is then left as it is. Returns its value.
   """
+  bridge = sys.modules.get("jax._src.xla_bridge")
+  if environ is os.environ and bridge is not None and bridge.backends_are_initialized():
+    return environ.get("XLA_FLAGS", "")
   flags = environ.get("XLA_FLAGS", "").split()
   given = {f.split("=", 1)[0] for f in flags}
   flags += [f for f in FAST_COMPILE_FLAGS if f.split("=", 1)[0] not in given]

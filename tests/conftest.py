@@ -9,6 +9,12 @@ import pathlib
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+from regrasp_mjx import cmdline  # noqa: E402
+
+# train.py and eval.py add these flags to XLA_FLAGS, which JAX's cache keys hash: with the same
+# flags here their subprocesses and this process share compiled programs.
+cmdline.fast_gpu_compile()
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 

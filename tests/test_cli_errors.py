@@ -186,6 +186,18 @@ def test_fast_gpu_compile_keeps_the_users_flags():
   ]
 
 
+def test_fast_gpu_compile_leaves_a_running_backend_alone(monkeypatch):
+  # Here jax already computed: the flags could not apply, and would only change cache keys.
+  import jax
+
+  from regrasp_mjx import cmdline
+
+  jax.numpy.zeros(1).block_until_ready()
+  monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_autotune_level=4")
+  assert cmdline.fast_gpu_compile() == "--xla_gpu_autotune_level=4"
+  assert os.environ["XLA_FLAGS"] == "--xla_gpu_autotune_level=4"
+
+
 def test_fast_compile_flags_are_known_to_this_xla():
   # XLA aborts a process whose XLA_FLAGS name a flag it does not know (a renamed one, say).
   from regrasp_mjx import cmdline
