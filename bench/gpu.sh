@@ -134,15 +134,16 @@ PY
       ;;
     compile_flags)
       # The race's regrasp_mjx PPO run (seed 0, to 0.95, empty cache) under each of FLAG_SETS
-      # (';'-separated XLA_FLAGS; the first, empty, is the default), through bench/compile_events.py:
-      # JAX's trace, lowering and compile events per program, then train.py's own timings.
+      # (';'-separated XLA_FLAGS, exactly: train.py gets --xla-autotune so it adds none of its own;
+      # the first, empty, is XLA's defaults), through bench/compile_events.py: JAX's trace,
+      # lowering and compile events per program, then train.py's own timings.
       IFS=';' read -ra sets <<< "${FLAG_SETS:-;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_llvm_disable_expensive_passes=true;--xla_gpu_enable_command_buffer=}"
       i=0
       for f in "${sets[@]}"; do
         i=$((i + 1))
         echo "--- XLA_FLAGS='$f'" | tee -a "$out/log.txt"
         t0=$(date +%s.%N)
-        XLA_FLAGS="$f" timeout ${FLAG_S:-120} python3 bench/compile_events.py --preset gpu --algo ppo --no-progress \
+        XLA_FLAGS="$f" timeout ${FLAG_S:-120} python3 bench/compile_events.py --preset gpu --algo ppo --no-progress --xla-autotune \
           --epochs ${RACE_EPOCHS:-6} --target-success 0.95 --seed ${SEED:-0} ${PPO_ENV:-} --out "/tmp/run_flags$i" \
           --cache "/tmp/jaxcache_flags${i}_$RANDOM" 2>&1 | grep -v warp > "/tmp/flags$i.txt"
         python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')" >> "/tmp/flags$i.txt"
