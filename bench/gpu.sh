@@ -13,6 +13,11 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/gpu.t
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$out/gpu.txt"
 shift || true
 
+# wall_since T0: the seconds since T0 (date +%s.%N), as the process wall-clock line.
+wall_since() {
+  python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $1:.1f} s')"
+}
+
 # ppo_timed NAME TIMEOUT FLAGS...: regrasp_mjx PPO on the gpu preset with PPO_ENV's flags and a
 # fresh compilation cache, timed from process start to exit; metrics to $out/metrics_ppo_NAME.csv.
 ppo_timed() {
@@ -20,7 +25,7 @@ ppo_timed() {
   local t0; t0=$(date +%s.%N)
   XLA_FLAGS="${PPO_XLA:-${XLA_FLAGS:-}}" timeout "$limit" python3 train.py --preset gpu --algo ppo --no-progress "$@" ${PPO_ENV:-} \
     --out "/tmp/run_ppo_$name" --cache "/tmp/jaxcache_${name}_$RANDOM" 2>&1 | grep --line-buffered -v warp
-  python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')"
+  wall_since "$t0"
   cp "/tmp/run_ppo_$name/metrics.csv" "$out/metrics_ppo_$name.csv"
 }
 
@@ -46,7 +51,7 @@ for job in "$@"; do
       t0=$(date +%s.%N)
       XLA_FLAGS="$flags" timeout 150 python3 train.py --preset gpu --algo gail --target-success 0.95 --no-progress \
         --object $obj --out "/tmp/run_$job" --cache /tmp/jaxcache_cold_$RANDOM 2>&1 | grep -v warp | tee -a "$out/log.txt"
-      python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')" | tee -a "$out/log.txt"
+      wall_since "$t0" | tee -a "$out/log.txt"
       cp "/tmp/run_$job/metrics.csv" "$out/metrics_$job.csv"; cp "/tmp/run_$job/policy.npz" "$out/policy_$job.npz" ;;
     scaling)
       # Training throughput against envs and seeds, the epoch's split into physics / acting /
@@ -83,7 +88,7 @@ for job in "$@"; do
       t0=$(date +%s.%N)
       timeout ${PPO_S:-200} python3 train.py --preset gpu --algo ppo --target-success 0.95 --no-progress \
         --epochs ${EPOCHS:-200} ${PPO_ENV:-} --out /tmp/run_ppo_final --cache /tmp/jaxcache_ppo_$RANDOM 2>&1 | grep --line-buffered -v warp | tee -a "$out/log.txt"
-      python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')" | tee -a "$out/log.txt"
+      wall_since "$t0" | tee -a "$out/log.txt"
       cp /tmp/run_ppo_final/metrics.csv "$out/metrics_ppo_final.csv"
       timeout ${BRAX_S:-240} python3 bench/brax_ppo.py --randomize ${BRAX_ENV:-} --timesteps ${BRAX_STEPS:-30000000} --evals ${BRAX_EVALS:-20} \
         --out "$out/brax_ppo_final.json" 2>&1 | grep --line-buffered -v warp | grep --line-buffered -v "^W1214" | tee -a "$out/log.txt" ;;
@@ -146,7 +151,7 @@ PY
         XLA_FLAGS="$f" timeout ${FLAG_S:-120} python3 bench/compile_events.py --preset gpu --algo ppo --no-progress --xla-autotune \
           --epochs ${RACE_EPOCHS:-6} --target-success 0.95 --seed ${SEED:-0} ${PPO_ENV:-} --out "/tmp/run_flags$i" \
           --cache "/tmp/jaxcache_flags${i}_$RANDOM" 2>&1 | grep -v warp > "/tmp/flags$i.txt"
-        python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $t0:.1f} s')" >> "/tmp/flags$i.txt"
+        wall_since "$t0" >> "/tmp/flags$i.txt"
         grep -E "backend_compile |jaxpr_trace |jaxpr_to_mlir|compiled in|^compile |eval success|compilations|process wall" "/tmp/flags$i.txt" | tee -a "$out/log.txt"
         python3 bench/ppo_race.py --run "/tmp/run_flags$i" --log "/tmp/flags$i.txt" 2>&1 | tee -a "$out/log.txt"
       done ;;

@@ -159,9 +159,7 @@ def main():
     if args.num_envs:
       cfg = dataclasses.replace(cfg, num_envs=args.num_envs)
     trainer = training.make_trainer(cfg)
-    ts = jax.block_until_ready(
-      jax.jit(training.over_seeds(trainer.init, cfg.seeds))(training.seed_keys(cfg))
-    )
+    ts = jax.block_until_ready(training.jit_init(trainer)(training.seed_keys(cfg)))
     t0 = time.perf_counter()
     compiled = (
       jax.jit(training.over_seeds(trainer.epoch, cfg.seeds, cfg.num_envs), donate_argnums=0)

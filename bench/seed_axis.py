@@ -51,7 +51,7 @@ def main():
     cfg = dataclasses.replace(cfg, num_envs=args.num_envs)
   cfg = dataclasses.replace(cfg, seeds=1)
   trainer = training.make_trainer(cfg)
-  ts = jax.block_until_ready(jax.jit(jax.vmap(trainer.init))(training.seed_keys(cfg)))
+  ts = jax.block_until_ready(training.jit_init(trainer)(training.seed_keys(cfg)))
   eval_keys = jax.random.split(jax.random.PRNGKey(5), 1)
   env, steps = trainer.env, cfg.unroll_length * cfg.updates_per_epoch
 

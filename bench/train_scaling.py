@@ -54,7 +54,7 @@ def _programs(cfg, profile: bool):
   trainer = training.make_trainer(cfg)
   env, s, n = trainer.env, cfg.seeds, cfg.num_envs
   steps = cfg.unroll_length * cfg.updates_per_epoch
-  state = jax.jit(training.over_seeds(trainer.init, cfg.seeds))(training.seed_keys(cfg))
+  state = training.jit_init(trainer)(training.seed_keys(cfg))
   state = jax.block_until_ready(state)
 
   def sim(key):

@@ -80,7 +80,8 @@ class RunResult:
 
 
 def compile_fns(trainer: training.Trainer, state, meanwhile=None):
-  """AOT-compiles epoch (donating its state) and evaluate for ``state``'s shapes and shardings.
+  """AOT-compiles epoch (donating its state) and evaluate for ``state``'s shapes (arrays or
+  shape structs), placed as ``training.shard_batch`` places a state.
 
   The two programs are lowered in turn, each compiled as soon as it is lowered: XLA compiles
   outside the GIL and each program holds a full physics step, so with cores to spare the
@@ -93,17 +94,18 @@ def compile_fns(trainer: training.Trainer, state, meanwhile=None):
   host_only = dict(
     epochs=1, max_episodes=0, target_success=0.0, eval_every=1, checkpoint_every_s=0.0, seed=0
   )
+  spec = jax.tree.map(
+    lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh),
+    state,
+    training.batch_shardings(state),
+  )
   key = (
     json.dumps(dataclasses.replace(trainer.cfg, **host_only).to_dict(), sort_keys=True),
-    str(jax.tree.map(lambda x: (x.shape, str(x.dtype), str(getattr(x, "sharding", ""))), state)),
+    str(jax.tree.map(lambda x: (x.shape, str(x.dtype), str(x.sharding)), spec)),
   )
   extra = None
   if key in _COMPILED:
     return (*_COMPILED[key], meanwhile and meanwhile())
-  spec = jax.tree.map(
-    lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)),
-    state,
-  )
   keys = jax.ShapeDtypeStruct((trainer.cfg.seeds, 2), np.uint32)
   cfg = trainer.cfg
   with ThreadPoolExecutor(2) as pool:
@@ -133,7 +135,7 @@ def load_run_state(source: str | pathlib.Path):
   except (json.JSONDecodeError, TypeError) as e:
     raise ValueError(f"{cfg_path}: not a valid run config ({e})") from e
   trainer = training.make_trainer(cfg)
-  template = jax.eval_shape(training.over_seeds(trainer.init, cfg.seeds), training.seed_keys(cfg))
+  template = training.jit_init(trainer).eval_shape(training.seed_keys(cfg))
   if source.is_dir():
     found = checkpoint.load_latest(run_dir / "checkpoints", template)
     if found is None:
@@ -204,7 +206,7 @@ def train(
   run_dir = pathlib.Path(out_dir)
   ckpt_dir = run_dir / "checkpoints"
   trainer = training.make_trainer(cfg)  # validates the demonstrations before any compilation
-  init = jax.jit(training.over_seeds(trainer.init, cfg.seeds))
+  init = training.jit_init(trainer)
   template = init.eval_shape(training.seed_keys(cfg))  # traced once, for init's call too
   run_dir.mkdir(parents=True, exist_ok=True)
   io.atomic_write_json(run_dir / "config.json", cfg.to_dict())
@@ -222,19 +224,17 @@ def train(
     log(f"resumed from {path} at epoch {start_epoch}")
   elif resume:
     log(f"no valid checkpoint in {ckpt_dir}; starting from scratch")
-  # The programs are compiled for the template's shapes and shardings; a fresh state (a small
-  # program of its own: 3 s of compiling on an H200) is made while they compile.
-  spec = jax.tree.map(
-    lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh),
-    template,
-    training.batch_shardings(template),
-  )
+  # A fresh state (a small program of its own: 3 s of compiling on an H200) is made while the
+  # programs compile for the template's shapes.
   t0 = time.perf_counter()
   if found is None:
-    make = lambda: jax.block_until_ready(training.shard_batch(init(training.seed_keys(cfg))))  # noqa: E731
-    epoch_fn, evaluate, ts = compile_fns(trainer, spec, make)
+
+    def fresh():
+      return jax.block_until_ready(training.shard_batch(init(training.seed_keys(cfg))))
+
+    epoch_fn, evaluate, ts = compile_fns(trainer, template, fresh)
   else:
-    epoch_fn, evaluate, _ = compile_fns(trainer, spec)
+    epoch_fn, evaluate, _ = compile_fns(trainer, template)
     ts = training.shard_batch(ts)
   compile_s = time.perf_counter() - t0
   log(

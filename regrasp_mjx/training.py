@@ -430,6 +430,12 @@ def over_seeds(fn: Callable, seeds: int, batch: int | None = None) -> Callable:
   return one
 
 
+def jit_init(trainer: Trainer):
+  """``trainer.init`` over its seeds, jitted: ``jit_init(t)(seed_keys(t.cfg))`` is a fresh
+  [seeds, ...] state and ``jit_init(t).eval_shape(seed_keys(t.cfg))`` its shapes."""
+  return jax.jit(over_seeds(trainer.init, trainer.cfg.seeds))
+
+
 def seed_keys(cfg: TrainConfig) -> jax.Array:
   """One PRNG key per seed: seed, seed + 1, ... ([seeds, 2])."""
   return jnp.stack([jax.random.PRNGKey(cfg.seed + i) for i in range(cfg.seeds)])

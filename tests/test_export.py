@@ -70,7 +70,7 @@ def test_gaussian_head_exports_its_greedy_policy(tmp_path):
 def test_export_cli_from_a_checkpoint(tmp_path):
   cfg = TrainConfig.cpu(num_envs=4, unroll_length=4)
   trainer = training.make_trainer(cfg)
-  ts = jax.jit(training.over_seeds(trainer.init, cfg.seeds))(training.seed_keys(cfg))
+  ts = training.jit_init(trainer)(training.seed_keys(cfg))
   run_dir = tmp_path / "run"
   from regrasp_mjx import io
 

@@ -589,12 +589,11 @@ def _rows(path: pathlib.Path) -> list[dict[str, str]]:
 
 def _template(cfg):
   """The TrainState shapes a checkpoint of ``cfg`` must have."""
-  import jax
 
   from regrasp_mjx import training
 
   trainer = training.make_trainer(cfg)
-  return jax.eval_shape(training.over_seeds(trainer.init, cfg.seeds), training.seed_keys(cfg))
+  return training.jit_init(trainer).eval_shape(training.seed_keys(cfg))
 
 
 @pytest.fixture(scope="module")

@@ -65,7 +65,7 @@ def test_gail_learns_and_seeds_differ(gail_two_seeds):
 def test_bc_learns_from_demos(tmp_path):
   cfg = tiny("bc", epochs=4)
   trainer = training.make_trainer(cfg)
-  ts0 = jax.jit(training.over_seeds(trainer.init, cfg.seeds))(training.seed_keys(cfg))
+  ts0 = training.jit_init(trainer)(training.seed_keys(cfg))
   ev = jax.jit(training.over_seeds(trainer.evaluate, cfg.seeds))
   keys = jax.random.split(jax.random.PRNGKey(5), 1)
   before = float(ev(ts0, keys)["eval/success"][0])
@@ -138,7 +138,7 @@ def test_corrupt_checkpoint_falls_back(tmp_path, capsys):
   data[len(data) // 2] ^= 0xFF
   ckpts[-1].write_bytes(bytes(data))
   trainer = training.make_trainer(cfg)
-  template = jax.eval_shape(training.over_seeds(trainer.init, cfg.seeds), training.seed_keys(cfg))
+  template = training.jit_init(trainer).eval_shape(training.seed_keys(cfg))
   warnings = []
   ts, record, path = checkpoint.load_latest(tmp_path / "checkpoints", template, warnings.append)
   assert path == ckpts[0] and record["epoch"] == 1
