@@ -150,7 +150,8 @@ def main(argv=None) -> int:
   print(
     f"compile {res.compile_s:.1f} s, training {res.train_s:.1f} s, evaluation {res.eval_s:.1f} s, "
     f"logging, checkpoints and export {res.host_s:.1f} s, total {total:.1f} s "
-    f"(start-up {total - res.wall_s:.1f} s)"
+    f"(start-up {total - res.wall_s:.1f} s, set-up {res.setup_s:.1f} s, "
+    f"of which backend {res.backend_s:.1f} s)"
   )
   stats = getattr(jax.devices()[0], "memory_stats", lambda: None)() or {}
   if stats.get("peak_bytes_in_use"):

@@ -77,6 +77,11 @@ class RunResult:
   """Seconds in the evaluations, the epoch-0 one included."""
   host_s: float = 0.0
   """Seconds of the host loop's own work: logging, checkpoints, the plot and the export."""
+  setup_s: float = 0.0
+  """Seconds from the call to the start of compiling: the backend's start, the model's build
+  and transfer, the state's trace and the run folder (and a checkpoint's load on resume)."""
+  backend_s: float = 0.0
+  """The part of ``setup_s`` that started jax's backend (on a GPU: the CUDA context)."""
 
 
 def compile_fns(trainer: training.Trainer, state, meanwhile=None):
@@ -203,6 +208,8 @@ def train(
   """Trains ``cfg`` into ``out_dir`` (resuming its newest valid checkpoint when ``resume``)."""
   wall0 = time.perf_counter()
   preload = cmdline.preload("tensorboardX", "matplotlib.pyplot", "tqdm")
+  jax.devices()  # starts the backend here, timed apart from the rest of the set-up
+  backend_s = time.perf_counter() - wall0
   run_dir = pathlib.Path(out_dir)
   ckpt_dir = run_dir / "checkpoints"
   trainer = training.make_trainer(cfg)  # validates the demonstrations before any compilation
@@ -227,6 +234,7 @@ def train(
   # A fresh state (a small program of its own: 3 s of compiling on an H200) is made while the
   # programs compile for the template's shapes.
   t0 = time.perf_counter()
+  setup_s = t0 - wall0
   if found is None:
 
     def fresh():
@@ -382,6 +390,8 @@ def train(
     steps_to_target=steps_to_target,
     eval_s=eval_s,
     host_s=host_s + time.perf_counter() - t0,
+    setup_s=setup_s,
+    backend_s=backend_s,
   )
 
 

@@ -57,6 +57,9 @@ def test_gail_learns_and_seeds_differ(gail_two_seeds):
   s0 = [r["disc/d_policy"] for r in rows if r["seed"] == "0"]
   s1 = [r["disc/d_policy"] for r in rows if r["seed"] == "1"]
   assert s0 != s1, "two seeds gave the same run"
+  # The timed parts of run.train account for its wall time (each timed apart, none twice).
+  parts = res.setup_s + res.compile_s + res.train_s + res.eval_s + res.host_s
+  assert 0 < res.backend_s <= res.setup_s and 0.95 * res.wall_s <= parts <= res.wall_s, res
   for f in ("config.json", "curves.png", "policy.npz", "policy_seed1.npz"):
     assert (out / f).is_file(), f
   assert checkpoint.list_checkpoints(out / "checkpoints")
