@@ -5,7 +5,8 @@
 
 For each grip rule in ``--grip-lead-s`` (0: grip on the estimate, the paper's rule; 0.3: grip
 once the position predicted over the measured latency plus 0.3 s, the fingers' closing and the
-slide while they clamp, has reached the goal's window), it runs
+slide while they clamp, has reached the goal's window; extrapolated as ``--grip-model`` says:
+constant velocity, or constant acceleration fitted over ``--fit-frames`` detections), it runs
 ``python -m regrasp_mjx.deploy.simrobot`` and ``python -m regrasp_mjx.deploy.run`` as separate
 processes (with ``--pin``, on cores 1 and 0 through ``taskset``), ``--trials`` random-goal
 trials at the given camera rate and latency (0 skips them), then ``--grid-trials`` trials per
@@ -112,6 +113,8 @@ def run_cell(
       f"--ki={args.ki}",
       f"--hold-s={hold_s}",
       f"--grip-lead-s={lead}",
+      f"--grip-model={args.grip_model}",
+      f"--fit-frames={args.fit_frames}",
       f"--realtime-factor={k}",
       "--reset-after-stop",
     ]
@@ -142,6 +145,8 @@ def run_cell(
     "fps": fps,
     "latency_ms": latency_ms,
     "grip_lead_s": lead,
+    "grip_model": args.grip_model,
+    "fit_frames": args.fit_frames,
     "hold_s": hold_s,
     "trials": trials,
     "wall_s": wall,
@@ -219,6 +224,13 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--grid-latency-ms", default="0,30,60")
   p.add_argument("--grid-trials", type=int, default=10, help="per cell; 0 skips the grid")
   p.add_argument("--grip-lead-s", default="0,0.3", help="grip rules to compare")
+  p.add_argument(
+    "--grip-model",
+    choices=("velocity", "accel"),
+    default="velocity",
+    help="the leads' extrapolation (the controller's --grip-model)",
+  )
+  p.add_argument("--fit-frames", type=int, default=4, help="the accel model's window")
   p.add_argument("--kp", type=float, default=0.1)
   p.add_argument("--ki", type=float, default=2.0, help="integral gain (grip and return), 1/s")
   p.add_argument(
@@ -264,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
       )
       result["headline"].append(c)
       print(
-        f"grip lead {lead:g} s, {args.camera_fps:g} fps, {args.camera_latency_ms:g} ms: "
+        f"grip lead {lead:g} s ({args.grip_model}), {args.camera_fps:g} fps, {args.camera_latency_ms:g} ms: "
         f"success {c['true_success']:.2f} (controller's estimate {c['success']:.2f}, "
         f"gripped {c['gripped']:.2f}) over {c['trials']} trials; final error median "
         f"{c['true_final_error_mm_median']:.1f} mm, overshoot mean {c['true_overshoot_mm_mean']:.1f} "

@@ -199,6 +199,27 @@ def test_observation_follows_the_policy_layout():
     run.observation_fn(["wrist_angle_rad", "friction"])
 
 
+def test_motion_fit_and_prediction():
+  # Samples of p = 5 + 40 t + 400 t^2 at 30 fps: velocity 120 mm/s and 800 mm/s^2 at t = 0.1.
+  t = [0.0, 1 / 30, 2 / 30, 0.1]
+  v, a = run.fit_motion(t, [5 + 40 * x + 400 * x * x for x in t])
+  assert v == pytest.approx(120.0) and a == pytest.approx(800.0)
+  assert run.fit_motion(t[:2], [0.0, 1.0]) == (pytest.approx(30.0), 0.0)
+  assert run.fit_motion(t[:1], [3.0]) == (0.0, 0.0)
+  # A jump no slide can make (a 50 mm step inside 33 ms): the acceleration is clamped to g.
+  assert run.fit_motion(t, [0.0, 0.0, 0.0, 50.0])[1] == run.MAX_ACC_MM_S2
+  mk = run._Marker(10.0, 0.0, 50.0, 100.0, -1000.0)
+  assert run.predict_mm(mk, 0.2, "velocity") == pytest.approx(20.0)  # the two-frame velocity
+  # Decelerating from 100 mm/s at 1000 mm/s^2 stops after 0.1 s, 5 mm on, and stays there.
+  assert run.predict_mm(mk, 0.05, "accel") == pytest.approx(10.0 + 5.0 - 1.25)
+  assert run.predict_mm(mk, 0.3, "accel") == pytest.approx(15.0)
+  assert run.predict_mm(mk._replace(acc_mm_s2=600.0), 0.1, "accel") == pytest.approx(23.0)
+  with pytest.raises(ValueError, match="grip_model must be one of velocity, accel"):
+    run.ControllerConfig(grip_model="quadratic")
+  with pytest.raises(ValueError, match="fit_frames must be an integer >= 3"):
+    run.ControllerConfig(fit_frames=2)
+
+
 def test_quantized_actions_and_sources(tmp_path):
   # Glove 0.004 rad above the wrist target: below half a step, hold; 0.006: step up.
   assert teleop.quantize_action(0.104, 0.1) == 0
@@ -243,7 +264,8 @@ def gentle_tilt(tmp_path_factory):
   )
 
 
-def test_clean_loop_grips_at_the_goal(gentle_tilt):
+@pytest.mark.parametrize("model, lead", [("velocity", 0.27), ("accel", 0.15)])
+def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead):
   # Lead 0.27 s and the gentler tilt gave final errors of 1.7-6.2 mm in 4 runs on the
   # loaded 2-core machine (lead 0.15 s with tilt 0.34 rad overshot by 12-16 mm in 2 of 3).
   # A real-time loop on two shared cores: it missed the 10 mm window once in a full suite
@@ -252,7 +274,9 @@ def test_clean_loop_grips_at_the_goal(gentle_tilt):
   # Why it varies (logged marker_vel_mm_s, 2026-12-14): the grip fires 0.27 s ahead while the
   # object accelerates through 80-110 mm/s; idle, 20 of 20 tries ended 0.3-7.7 mm from the goal;
   # beside one busy core, 11 of 12 (the object at the robot's grip 14.0-19.4 mm, the miss 10.6).
-  cfg = run.ControllerConfig(**{**FAST, "grip_lead_s": 0.27})
+  # The accel model (lead 0.15 s, the fingers' closing time): 20 of 20 idle (0.2-7.3 mm),
+  # 10 of 12 beside a busy core (both misses short, 10.1 and 11.8 mm).
+  cfg = run.ControllerConfig(**{**FAST, "grip_lead_s": lead, "grip_model": model})
   tries = []
   for attempt in range(3):
     with serving() as robot, controller(robot, gentle_tilt, cfg) as (ctrl, tap, rows):

@@ -479,6 +479,13 @@ class ControllerConfig:
   estimated velocity over the frame's measured age plus the lead. The lead covers the
   fingers' closing time (0.15 s) and the sliding while they clamp an accelerating object: 0.3 s
   measured best at 30 fps / 30 ms on the new physics (docs/DEPLOY_LOOP.md)."""
+  grip_model: str = "velocity"
+  """How the predictive grip extrapolates: ``velocity`` (constant velocity, the difference of
+  the last two detections) or ``accel`` (constant acceleration: velocity and acceleration at
+  the newest detection fitted by least squares over the last ``fit_frames``; a decelerating
+  object is extrapolated no further than where it would stop)."""
+  fit_frames: int = 4
+  """Detections the ``accel`` model's fit uses (at least 3; fewer recent ones: velocity only)."""
   grip_s: float = 0.3
   """Hold the wrist this long after the grip command while the fingers close."""
   approach_timeout_s: float = 3.0
@@ -514,6 +521,12 @@ class ControllerConfig:
         raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
     if self.grip_lead_s < 0 or self.return_timeout_s < 0 or self.stop_linger_s < 0:
       raise ValueError("grip_lead_s, return_timeout_s and stop_linger_s must be >= 0")
+    if self.grip_model not in GRIP_MODELS:
+      raise ValueError(
+        f"grip_model must be one of {', '.join(GRIP_MODELS)}, got {self.grip_model!r}"
+      )
+    if not (isinstance(self.fit_frames, int) and self.fit_frames >= 3):
+      raise ValueError(f"fit_frames must be an integer >= 3, got {self.fit_frames!r}")
 
 
 class Phase:
@@ -575,6 +588,7 @@ LOG_COLUMNS = (
   "feedback_age_s",
   "marker_mm",
   "marker_vel_mm_s",
+  "marker_acc_mm_s2",
   "marker_age_s",
   "frames",
   "detected",
@@ -610,6 +624,44 @@ class _Marker(NamedTuple):
   pos_mm: float
   t_capture: float
   vel_mm_s: float
+  """The difference of the last two detections over their capture times."""
+  fit_vel_mm_s: float = math.nan
+  """Velocity at this detection, from ``fit_motion`` over the recent detections."""
+  acc_mm_s2: float = math.nan
+  """Acceleration from the same fit (0 with fewer than three recent detections)."""
+
+
+GRIP_MODELS = ("velocity", "accel")
+MAX_ACC_MM_S2 = 9810.0
+"""|acceleration| the fit may report: gravity's (a rail slide is gravity less friction)."""
+
+
+def fit_motion(t_s: Sequence[float], pos_mm: Sequence[float]) -> tuple[float, float]:
+  """(velocity, acceleration) at the last of the samples, by least squares.
+
+  Three or more samples: p(tau) = p0 + v tau + a tau^2 / 2 in tau = t - t_last, the
+  acceleration clamped to +-``MAX_ACC_MM_S2``; two: their difference, acceleration 0; fewer:
+  (0, 0). Samples must be in time order with distinct times.
+  """
+  n = len(t_s)
+  if n < 2:
+    return 0.0, 0.0
+  if n == 2:
+    return (pos_mm[1] - pos_mm[0]) / (t_s[1] - t_s[0]), 0.0
+  tau = np.asarray(t_s, np.float64) - t_s[-1]
+  a_mat = np.stack([np.ones(n), tau, 0.5 * tau * tau], axis=1)
+  (_, v, a), *_ = np.linalg.lstsq(a_mat, np.asarray(pos_mm, np.float64), rcond=None)
+  return float(v), float(np.clip(a, -MAX_ACC_MM_S2, MAX_ACC_MM_S2))
+
+
+def predict_mm(mk: _Marker, horizon_s: float, model: str = "velocity") -> float:
+  """Where the marker ``mk`` will be ``horizon_s`` after its capture, under ``model``."""
+  if model == "velocity":
+    return mk.pos_mm + mk.vel_mm_s * horizon_s
+  v, a = mk.fit_vel_mm_s, mk.acc_mm_s2
+  if a * v < 0:  # decelerating: it stops after -v / a and goes no further
+    horizon_s = min(horizon_s, -v / a)
+  return mk.pos_mm + v * horizon_s + 0.5 * a * horizon_s * horizon_s
 
 
 class _Feedback(NamedTuple):
@@ -688,6 +740,7 @@ class Controller:
     )
     self._fb: _Feedback | None = None
     self._marker: _Marker | None = None
+    self._track: list[tuple[float, float]] = []  # recent detections (t_capture, pos), for the fit
     self._min_seq: int | None = None
     self._min_capture = -math.inf
     self._acks: list[tuple[protocol.Message, protocol.Ack]] = []
@@ -775,7 +828,15 @@ class Controller:
         dt = frame.t_capture - prev.t_capture
         if 0 < dt <= 4 * self.cfg.hold_s:
           vel = (pos - prev.pos_mm) / dt
-      self._marker = _Marker(pos, frame.t_capture, vel)
+      # The fit's window: the last fit_frames detections, none more than 4 hold times older
+      # than the one before it (frames arrive in capture order: older ones are dropped).
+      track = self._track
+      if track and not 0 < frame.t_capture - track[-1][0] <= 4 * self.cfg.hold_s:
+        track.clear()
+      track.append((frame.t_capture, pos))
+      del track[: -self.cfg.fit_frames]
+      fv, acc = fit_motion([t for t, _ in track], [q for _, q in track])
+      self._marker = _Marker(pos, frame.t_capture, vel, fv, acc)
 
   def _wait_until(self, t: float) -> None:
     """Sleeps until clock time ``t``, processing camera frames as they arrive."""
@@ -827,6 +888,7 @@ class Controller:
     self._min_seq = ack.seq
     self._min_capture = ack.t_send + self._offset()
     self._fb, self._marker = None, None
+    self._track.clear()
     self.estimator.reset()
     self.safety = self._new_safety()
     self.safety.reset(t_start)
@@ -873,7 +935,7 @@ class Controller:
           if cfg.grip_lead_s > 0:
             # Reached or passed: a fast object's prediction can jump over the 20 mm window
             # between two frames, and waiting would only grip further past the goal.
-            predicted = mk.pos_mm + mk.vel_mm_s * (now - mk.t_capture + cfg.grip_lead_s)
+            predicted = predict_mm(mk, now - mk.t_capture + cfg.grip_lead_s, cfg.grip_model)
             reached = direction * (predicted - goal_mm) >= -cfg.grip_radius_mm
           else:
             reached = abs(mk.pos_mm - goal_mm) <= cfg.grip_radius_mm
@@ -939,6 +1001,7 @@ class Controller:
             "feedback_age_s": fb_age,
             "marker_mm": mk.pos_mm if mk is not None else math.nan,
             "marker_vel_mm_s": mk.vel_mm_s if mk is not None else math.nan,
+            "marker_acc_mm_s2": mk.acc_mm_s2 if mk is not None else math.nan,
             "marker_age_s": mk_age,
             "frames": st[0],
             "detected": st[1],
@@ -1072,6 +1135,14 @@ def build_parser() -> argparse.ArgumentParser:
     default=d.grip_lead_s,
     help="grip on the position predicted this far ahead (0: on the estimate, the paper's rule)",
   )
+  p.add_argument(
+    "--grip-model",
+    choices=GRIP_MODELS,
+    default=d.grip_model,
+    help="the lead's extrapolation: constant velocity (two detections) or constant "
+    "acceleration (least squares over --fit-frames detections)",
+  )
+  p.add_argument("--fit-frames", type=int, default=d.fit_frames, help="the accel model's window")
   p.add_argument("--grip-s", type=float, default=d.grip_s)
   p.add_argument("--approach-timeout-s", type=float, default=d.approach_timeout_s)
   p.add_argument("--return-timeout-s", type=float, default=d.return_timeout_s)
@@ -1121,6 +1192,8 @@ def main(argv: Sequence[str] | None = None) -> int:
       hold_s=args.hold_s,
       stop_s=args.stop_s,
       grip_lead_s=args.grip_lead_s,
+      grip_model=args.grip_model,
+      fit_frames=args.fit_frames,
       grip_s=args.grip_s,
       approach_timeout_s=args.approach_timeout_s,
       return_timeout_s=args.return_timeout_s,
