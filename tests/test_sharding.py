@@ -12,9 +12,15 @@ import subprocess
 import sys
 
 import pytest
+from conftest import CACHE
 
 SCRIPT = """
 import json, sys, jax
+# The suite's persistent cache (conftest.CACHE): the two processes' programs are compiled once
+# per machine, not at every run of the suite (164 s of a warm 9-minute suite without it).
+jax.config.update("jax_compilation_cache_dir", sys.argv[2])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 from regrasp_mjx import run
 from regrasp_mjx.config import EnvConfig, PPOConfig, TrainConfig
 cfg = TrainConfig.cpu(algo="gail", env=EnvConfig(episode_steps=60), num_envs=16, unroll_length=8,
@@ -32,7 +38,7 @@ def _start(tmp_path, n_devices):
   env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n_devices}"
   out = tmp_path / f"run{n_devices}"
   return subprocess.Popen(
-    [sys.executable, "-c", SCRIPT, str(out)],
+    [sys.executable, "-c", SCRIPT, str(out), str(CACHE)],
     stdout=subprocess.PIPE,
     stderr=subprocess.PIPE,
     text=True,
