@@ -44,6 +44,8 @@ import time
 
 import numpy as np
 
+from regrasp_mjx.deploy.run import GRIP_MODELS, ControllerConfig
+
 REPO = pathlib.Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
@@ -226,11 +228,13 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--grip-lead-s", default="0,0.3", help="grip rules to compare")
   p.add_argument(
     "--grip-model",
-    choices=("velocity", "accel"),
-    default="velocity",
+    choices=GRIP_MODELS,
+    default=ControllerConfig.grip_model,
     help="the leads' extrapolation (the controller's --grip-model)",
   )
-  p.add_argument("--fit-frames", type=int, default=4, help="the accel model's window")
+  p.add_argument(
+    "--fit-frames", type=int, default=ControllerConfig.fit_frames, help="the accel model's window"
+  )
   p.add_argument("--kp", type=float, default=0.1)
   p.add_argument("--ki", type=float, default=2.0, help="integral gain (grip and return), 1/s")
   p.add_argument(

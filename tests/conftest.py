@@ -21,10 +21,7 @@ import pytest  # noqa: E402
 CACHE = pathlib.Path(
   os.environ.get("REGRASP_JAX_CACHE", pathlib.Path.home() / ".cache" / "regrasp_mjx" / "jax")
 )
-CACHE.mkdir(parents=True, exist_ok=True)
-jax.config.update("jax_compilation_cache_dir", str(CACHE))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+cmdline.use_compilation_cache(CACHE)
 
 
 @pytest.fixture(scope="session")

@@ -272,7 +272,7 @@ def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead):
   # (gripped short at 29.6 mm) and once in 51 runs of this trial after it (2026-12-14), so it
   # gets up to 3 tries; every try must grip, and the other checks hold for the one that succeeded.
   # Why it varies (logged marker_vel_mm_s, 2026-12-14): the grip fires 0.27 s ahead while the
-  # object accelerates through 80-110 mm/s; idle, 20 of 20 tries ended 0.3-7.7 mm from the goal;
+  # object accelerates through 60-110 mm/s; idle, 20 of 20 tries ended 0.3-7.7 mm from the goal;
   # beside one busy core, 11 of 12 (the object at the robot's grip 14.0-19.4 mm, the miss 10.6).
   # The accel model (lead 0.15 s, the fingers' closing time): 20 of 20 idle (0.2-7.3 mm),
   # 10 of 12 beside a busy core (both misses short, 10.1 and 11.8 mm).

@@ -15,13 +15,11 @@ import pytest
 from conftest import CACHE
 
 SCRIPT = """
-import json, sys, jax
+import json, pathlib, sys, jax
+from regrasp_mjx import cmdline, run
 # The suite's persistent cache (conftest.CACHE): the two processes' programs are compiled once
 # per machine, not at every run of the suite (164 s of a warm 9-minute suite without it).
-jax.config.update("jax_compilation_cache_dir", sys.argv[2])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-from regrasp_mjx import run
+cmdline.use_compilation_cache(pathlib.Path(sys.argv[2]))
 from regrasp_mjx.config import EnvConfig, PPOConfig, TrainConfig
 cfg = TrainConfig.cpu(algo="gail", env=EnvConfig(episode_steps=60), num_envs=16, unroll_length=8,
                       updates_per_epoch=4, epochs=1, eval_envs=8,

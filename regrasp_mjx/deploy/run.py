@@ -625,9 +625,9 @@ class _Marker(NamedTuple):
   t_capture: float
   vel_mm_s: float
   """The difference of the last two detections over their capture times."""
-  fit_vel_mm_s: float = math.nan
+  fit_vel_mm_s: float
   """Velocity at this detection, from ``fit_motion`` over the recent detections."""
-  acc_mm_s2: float = math.nan
+  acc_mm_s2: float
   """Acceleration from the same fit (0 with fewer than three recent detections)."""
 
 
@@ -822,20 +822,17 @@ class Controller:
     if est.detected and pos is not None and math.isfinite(pos) and abs(pos) < 1000.0:
       st[1] += 1
       self.counts["detected"] += 1
-      vel = 0.0
-      prev = self._marker
-      if prev is not None:
-        dt = frame.t_capture - prev.t_capture
-        if 0 < dt <= 4 * self.cfg.hold_s:
-          vel = (pos - prev.pos_mm) / dt
-      # The fit's window: the last fit_frames detections, none more than 4 hold times older
-      # than the one before it (frames arrive in capture order: older ones are dropped).
+      # The recent detections: the last fit_frames, none more than 4 hold times older than the
+      # one before it (frames arrive in capture order: older ones are dropped). The two newest
+      # give the velocity, all of them the fit.
       track = self._track
       if track and not 0 < frame.t_capture - track[-1][0] <= 4 * self.cfg.hold_s:
         track.clear()
       track.append((frame.t_capture, pos))
       del track[: -self.cfg.fit_frames]
-      fv, acc = fit_motion([t for t, _ in track], [q for _, q in track])
+      ts, ps = [t for t, _ in track], [q for _, q in track]
+      vel = fit_motion(ts[-2:], ps[-2:])[0]
+      fv, acc = fit_motion(ts, ps)
       self._marker = _Marker(pos, frame.t_capture, vel, fv, acc)
 
   def _wait_until(self, t: float) -> None:
