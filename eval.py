@@ -133,8 +133,8 @@ def build(args: argparse.Namespace) -> tuple[Any, Any]:
     raise ValueError(f"--trials must be >= 1, got {args.trials}")
   if args.video < 0:
     raise ValueError(f"--video must be >= 0, got {args.video}")
-  if args.out.exists() and not args.out.is_dir():
-    raise ValueError(f"--out {args.out} is a file, not a folder")
+  cmdline.check_output(args.out, "--out")
+  cmdline.check_output(args.cache, "--cache")
   trials = args.trials
   if trials is None:
     trials = len(args.goals) if args.goals else ev.DEFAULT_TRIALS
@@ -213,13 +213,17 @@ def main(argv=None) -> int:
   except ValueError as e:
     print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
     return 2
-  t_write = time.perf_counter()
-  paths = ev.write_outputs(result, args.out, plots=not args.no_plots)
-  write_s = time.perf_counter() - t_write
   print()
   print(f"criterion: {ev.criterion_text(grid, env_cfg)}")
   print(ev.format_table(result.records, "success"))
   print()
+  t_write = time.perf_counter()
+  try:  # the table is printed first: a full disk here loses the files, not the sweep
+    paths = ev.write_outputs(result, args.out, plots=not args.no_plots)
+  except OSError as e:
+    print(f"error: writing the results into {args.out}: {e}", file=sys.stderr)
+    return 2
+  write_s = time.perf_counter() - t_write
   n_trials = len(result.policies) * sum(len(r.friction) for r in result.runs)
   print(
     f"compile {result.compile_s:.1f} s ({result.compiled} of {result.programs} programs compiled, "

@@ -14,7 +14,6 @@ import time
 
 _START = time.perf_counter()  # before the imports: "total" counts the whole process
 
-import argparse  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 import pathlib  # noqa: E402
@@ -27,9 +26,7 @@ DEFAULT_CACHE = pathlib.Path.home() / ".cache" / "regrasp_mjx" / "jax"
 
 
 def parse(argv=None):
-  p = cmdline.Parser(
-    description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
-  )
+  p = cmdline.Parser(description=__doc__.split("\n")[0], formatter_class=cmdline.HelpFormatter)
   p.add_argument("--algo", choices=ALGOS, default=None, help="algorithm (default gail)")
   p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="hyperparameter preset")
   p.add_argument("--object", default=None, help="object to train on (default cuboid)")
@@ -115,16 +112,14 @@ def main(argv=None) -> int:
       cfg = build_config(args)
       stamp = time.strftime("%Y%m%d-%H%M%S")
       out = args.out or pathlib.Path("runs") / f"{cfg.algo}_{cfg.env.object}_{stamp}"
-      if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file, not a folder")
+      cmdline.check_output(out, "--out")
       if out.exists() and any(out.iterdir()):
         raise ValueError(f"--out {out} exists and is not empty; use --resume {out} to continue it")
     if cfg.demos and os.path.isdir(cfg.demos):
       raise ValueError(f"--demos {cfg.demos}: is a directory, expected a demonstrations .npz")
     if cfg.demos and not os.path.isfile(cfg.demos):
       raise ValueError(f"--demos {cfg.demos}: no such file")
-    if args.cache.exists() and not args.cache.is_dir():
-      raise ValueError(f"--cache {args.cache} is a file, not a folder")
+    cmdline.check_output(args.cache, "--cache")
   except (ValueError, TypeError, json.JSONDecodeError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

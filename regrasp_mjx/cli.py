@@ -60,7 +60,39 @@ def _kind(tp):
   return {"type": tp}
 
 
+def _show(v) -> str:
+  if isinstance(v, tuple):
+    return " ".join(_show(x) for x in v)
+  if isinstance(v, float):
+    return f"{v:g}"
+  return str(v) if v != "" else "''"
+
+
+@functools.cache
+def _preset(name: str, algo: str) -> config_lib.TrainConfig:
+  return config_lib.PRESETS[name](algo=algo)
+
+
+def preset_values(section: str, name: str) -> str:
+  """What each preset sets a field to, for its help: ``(every preset: 0.95)``, or
+  ``(cpu: 64, gpu: 4096, paper: 1)``, with an algorithm named where its preset differs
+  (``gpu: 0.0003 (ppo: 0.0001)``)."""
+  seen: dict[str, str] = {}
+  for pname in config_lib.PRESETS:
+    by_algo = {}
+    for algo in config_lib.ALGOS:
+      cfg = _preset(pname, algo)
+      by_algo[algo] = _show(getattr(cfg if section == "top" else getattr(cfg, section), name))
+    base = by_algo[config_lib.ALGOS[0]]
+    rest = [f"{a}: {v}" for a, v in by_algo.items() if v != base]
+    seen[pname] = f"{base} ({', '.join(rest)})" if rest else base
+  if len(set(seen.values())) == 1:
+    return f"(every preset: {next(iter(seen.values()))})"
+  return "(" + ", ".join(f"{k}: {v}" for k, v in seen.items()) + ")"
+
+
 def add_config_flags(p: argparse.ArgumentParser, skip: set[str] = frozenset()) -> None:
+  """A flag for each config field; its help ends with what each preset sets it to."""
   hints_top = typing.get_type_hints(config_lib.TrainConfig)
   g = p.add_argument_group("training (TrainConfig)")
   for f in dataclasses.fields(config_lib.TrainConfig):
@@ -70,7 +102,7 @@ def add_config_flags(p: argparse.ArgumentParser, skip: set[str] = frozenset()) -
       f"--{f.name.replace('_', '-')}",
       dest=f"top.{f.name}",
       default=None,
-      help=field_docs(config_lib.TrainConfig).get(f.name, ""),
+      help=f"{field_docs(config_lib.TrainConfig).get(f.name, '')} {preset_values('top', f.name)}",
       **_kind(hints_top[f.name]),
     )
   for sec, cls in SECTIONS.items():
@@ -81,7 +113,7 @@ def add_config_flags(p: argparse.ArgumentParser, skip: set[str] = frozenset()) -
         f"--{sec}.{f.name.replace('_', '-')}",
         dest=f"{sec}.{f.name}",
         default=None,
-        help=field_docs(cls).get(f.name, ""),
+        help=f"{field_docs(cls).get(f.name, '')} {preset_values(sec, f.name)}",
         **_kind(hints[f.name]),
       )
 

@@ -26,6 +26,36 @@ class Parser(argparse.ArgumentParser):
     sys.exit(2)
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+  """Shows a flag's default only where it says something: not for ``None`` (the flag is unset,
+  its help says what then happens), not for a switch's ``False``, not twice."""
+
+  def _get_help_string(self, action):
+    if action.default in (None, False, argparse.SUPPRESS) or "default" in (action.help or ""):
+      return action.help
+    return super()._get_help_string(action)
+
+
+def check_output(path, flag: str, expected: str = "") -> None:
+  """Raises ``ValueError`` unless ``path`` can be written: a file path when ``expected`` names
+  the file (``"a policy .npz"``), a folder when it is empty. Creates nothing, so a command
+  checks its outputs before it spends minutes computing what goes in them; the folders above
+  ``path`` may be missing (the command makes them), but the nearest existing one must be a
+  writable folder."""
+  path = pathlib.Path(path)
+  if expected and path.is_dir():
+    raise ValueError(f"{flag} {path}: is a directory, expected {expected} path")
+  if not expected and path.exists() and not path.is_dir():
+    raise ValueError(f"{flag} {path}: is a file, not a folder")
+  above = path.parent if expected or not path.exists() else path
+  while not above.exists() and above != above.parent:
+    above = above.parent
+  if not above.is_dir():
+    raise ValueError(f"{flag} {path}: {above} is a file, so nothing can be made under it")
+  if not os.access(above, os.W_OK | os.X_OK):
+    raise ValueError(f"{flag} {path}: {above} is not writable")
+
+
 def use_compilation_cache(path: pathlib.Path) -> None:
   """Points JAX's persistent compilation cache at ``path`` (created), for programs that took
   over a second to compile. jax is imported here, not at module level (see above)."""

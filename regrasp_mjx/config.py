@@ -239,7 +239,7 @@ class PPOConfig:
   """PPO: clipped surrogate, GAE, value loss, entropy bonus (also GAIL's generator)."""
 
   learning_rate: float = 3e-4
-  """Adam step size of the policy and value networks (the gpu preset's PPO: 1e-4)."""
+  """Adam step size of the policy and value networks."""
   discount: float = 0.99
   """gamma. The paper's Table 3 uses 0.95 (the paper preset does too), a 20-step horizon that
   is shorter than the ~30 steps of tilting before the object first moves; 0.99 lets PPO credit

@@ -251,8 +251,7 @@ def main(argv: list[str] | None = None) -> int:
       return 0
     if args.episodes < 1:
       raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.out.is_dir():
-      raise ValueError(f"--out {args.out}: is a directory, expected a demonstrations .npz path")
+    cmdline.check_output(args.out, "--out", "a demonstrations .npz")
     mu, m = args.friction, args.mass_g
     cfg = EnvConfig(
       object=args.object,

@@ -81,8 +81,7 @@ def main(argv=None) -> int:
   try:
     if args.seed_index < 0:
       raise ValueError(f"--seed-index {args.seed_index} out of range: must be >= 0")
-    if args.out.is_dir():
-      raise ValueError(f"--out {args.out}: is a directory, expected a policy .npz path")
+    cmdline.check_output(args.out, "--out", "a policy .npz")
     if not args.source.exists():  # before importing jax: bad input fails in a second
       raise ValueError(f"{args.source}: no such run folder or checkpoint")
     if args.source.is_dir() and not (args.source / "config.json").is_file():

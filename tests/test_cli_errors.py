@@ -50,6 +50,8 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
   """(command line, the text or texts the one error line must contain)."""
   missing = str(d / "missing.npz")
   folder, text = str(d / "folder"), str(d / "text.txt")
+  under = f"{text}/sub"  # a path below a file: no command can create it
+  below = (under, "text.txt is a file, so nothing can be made under it")
   train = [sys.executable, str(ROOT / "train.py")]
   ev = [sys.executable, str(ROOT / "eval.py")]
   export = [sys.executable, "-m", "regrasp_mjx.export"]
@@ -86,6 +88,8 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     # train.py (test_training covers --num-envs -4, --object anvil, --demos missing.npz, ...)
     (train + ["--demos", folder], (folder, "is a directory")),
     (train + ["--out", text], (text, "is a file, not a folder")),
+    (train + ["--out", under], below),
+    (train + ["--cache", under], below),
     (train + ["--resume", str(d / "run")], "run/config.json: not a valid run config"),
     (train + ["--env.fault-nan-rate", "2"], "fault_nan_rate must be in [0, 1], got 2.0"),
     (train + ["--algo", "dqn"], "invalid choice: 'dqn'"),
@@ -95,18 +99,22 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (ev + [str(d / "truncated.npz")], "truncated.npz: not a readable .npz"),
     (ev + [str(d / "pickle.npz")], "pickle.npz: a pickle, refused"),
     (ev + [str(POLICY), "--out", text], (text, "is a file, not a folder")),
+    (ev + [str(POLICY), "--cache", under], below),
     (ev + ["--frobnicate"], "unrecognized arguments: --frobnicate"),
     # python -m regrasp_mjx.export
     (export + [missing, "--out", str(d / "p.npz")], "no such run folder or checkpoint"),
     (export + [folder, "--out", str(d / "p.npz")], "no config.json"),
     (export + [folder, "--out", str(d / "p.npz"), "--seed-index", "-1"], "--seed-index -1"),
     (export + [folder, "--out", folder], (folder, "is a directory")),
+    (export + [folder, "--out", f"{under}.npz"], below),
+    (export + [str(POLICY), "--out", str(d / "p.npz")], "not a checkpoint in a run folder"),
     (export + [folder], "the following arguments are required: --out"),
     # python -m regrasp_mjx.demos record|validate
     (demos + ["validate", folder], (folder, "is a directory")),
     (demos + ["record", "--friction", "-1", "--out", str(d / "x.npz")], "friction_range must"),
     (demos + ["record", "--object", "anvil", "--out", str(d / "x.npz")], "unknown object"),
     (demos + ["record", "--out", folder], (folder, "is a directory")),
+    (demos + ["record", "--out", f"{under}.npz"], below),
     (demos + ["replay"], "invalid choice: 'replay'"),
     # python -m regrasp_mjx.deploy.calibrate (test_calibrate covers missing files, bad boards)
     (calib + [folder], (folder, "holds no images")),  # a folder is fine, an empty one not
@@ -119,6 +127,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (deploy_with(marker=missing), (missing, "No such file")),
     (deploy_with(log=folder), (folder, "is a directory")),
     (deploy_with(summary=folder), (folder, "is a directory")),
+    (deploy_with(log=f"{under}.csv"), below),
     (deploy_with(camera=missing), (missing, "no such file")),
     (deploy_with(goals="5000"), "--goals must be finite"),
     (deploy_with(realtime_factor="0"), "realtime factor"),
@@ -130,6 +139,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (sim + ["--friction", "x,y"], "--friction expects LO,HI or one number, got 'x,y'"),
     (sim + ["--trial-log", folder], (folder, "is a directory")),
     (sim + ["--write-setup", text], (text, "is a file")),
+    (sim + ["--trial-log", f"{under}.csv"], below),
     (sim + ["--frobnicate"], "unrecognized arguments: --frobnicate"),
     # python -m regrasp_mjx.deploy.teleop glove|keyboard|record
     (glove + ["--source", f"csv:{missing}"], (missing, "No such file")),
@@ -137,6 +147,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (glove + ["--source", f"csv:{d / 'pickle.npz'}"], "pickle.npz: not a text CSV file"),
     (glove + ["--amplitude-rad", "5"], "amplitude <= 0.88"),
     (teleop + ["record", "--out", folder, "--timeout-s", "0.5"], (folder, "is a directory")),
+    (teleop + ["record", "--out", f"{under}.npz", "--timeout-s", "0.5"], below),
     (teleop + ["record", "--out", str(d / "t.npz"), "--object", "anvil"], "unknown object"),
     (teleop + ["mouse"], "invalid choice: 'mouse'"),
   ]
@@ -206,3 +217,52 @@ def test_fast_compile_flags_are_known_to_this_xla():
   code = "import jax; print(jax.numpy.arange(3).sum())"
   r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
   assert r.returncode == 0 and r.stdout.strip() == "3", r.stderr[-500:]
+
+
+def test_help_gives_each_presets_value():
+  """A flag's help ends with what each preset sets it to (per algorithm where that differs),
+  read from the presets themselves, and argparse's "(default: None)" of an unset flag is gone."""
+  import contextlib
+  import io
+
+  import train
+  from regrasp_mjx import cli
+  from regrasp_mjx.config import TrainConfig
+
+  assert cli.preset_values("top", "num_envs") == (
+    f"(cpu: {TrainConfig.cpu().num_envs}, gpu: {TrainConfig.gpu().num_envs}, "
+    f"paper: {TrainConfig.paper().num_envs})"
+  )
+  gpu_ppo = TrainConfig.gpu(algo="ppo").ppo.learning_rate
+  assert f"gpu: 0.0003 (ppo: {gpu_ppo:g})" in cli.preset_values("ppo", "learning_rate")
+  assert cli.preset_values("env", "object") == "(every preset: cuboid)"
+  assert cli.preset_values("env", "friction_range").startswith("(cpu: None, gpu: 0.1 0.5,")
+  out = io.StringIO()
+  with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
+    train.parse(["--help"])
+  text = " ".join(out.getvalue().split())
+  assert "(default: None)" not in text and "(default: False)" not in text
+  assert "(default: cpu)" in text and "(every preset: 150)" in text
+
+
+def test_check_output_names_what_blocks_a_path(tmp_path):
+  """Outputs are checked before any work, and the check creates nothing."""
+  from regrasp_mjx import cmdline
+
+  (tmp_path / "f.txt").write_text("x")
+  cmdline.check_output(tmp_path / "new" / "deeper", "--out")  # missing folders are made later
+  cmdline.check_output(tmp_path / "new" / "p.npz", "--out", "a policy .npz")
+  cmdline.check_output(tmp_path, "--out")  # an existing folder
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["f.txt"]
+  for path, expected, want in [
+    (tmp_path / "f.txt", "", "f.txt: is a file, not a folder"),
+    (tmp_path, "a policy .npz", "is a directory, expected a policy .npz path"),
+    (tmp_path / "f.txt" / "a" / "p.npz", "a policy .npz", "f.txt is a file, so nothing can"),
+  ]:
+    with pytest.raises(ValueError, match=want):
+      cmdline.check_output(path, "--out", expected)
+  if os.geteuid() != 0:  # root may write anywhere
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o555)
+    with pytest.raises(ValueError, match="locked is not writable"):
+      cmdline.check_output(locked / "run", "--out")

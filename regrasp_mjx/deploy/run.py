@@ -64,6 +64,7 @@ from typing import Any, NamedTuple
 import cv2
 import numpy as np
 
+from regrasp_mjx import cmdline
 from regrasp_mjx.deploy import camera as camera_lib
 from regrasp_mjx.deploy import link, pd, protocol
 from regrasp_mjx.deploy.calibrate import CameraCalibration
@@ -1166,8 +1167,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   try:
     clock = ScaledClock(args.realtime_factor)
     for flag, out in (("--log", args.log), ("--summary", args.summary)):
-      if out and pathlib.Path(out).is_dir():
-        raise ValueError(f"{flag} {out}: is a directory, expected a file path")
+      if out:
+        cmdline.check_output(out, flag, "a file")
       if out and not pathlib.Path(out).parent.is_dir():
         raise ValueError(f"{flag} {out}: folder {pathlib.Path(out).parent} does not exist")
     policy = load_policy(args.policy)

@@ -57,7 +57,7 @@ import cv2
 import mujoco
 import numpy as np
 
-from regrasp_mjx import mdp
+from regrasp_mjx import cmdline, mdp
 from regrasp_mjx.config import EnvConfig
 from regrasp_mjx.deploy import link, protocol, run
 from regrasp_mjx.deploy import synthetic as S
@@ -562,10 +562,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise ValueError(f"{flag} must be in [0, 65535], got {port}")
     if not 0 <= args.frame_loss <= 1:
       raise ValueError(f"--frame-loss must be a probability in [0, 1], got {args.frame_loss}")
-    if args.trial_log and pathlib.Path(args.trial_log).is_dir():
-      raise ValueError(f"--trial-log {args.trial_log}: is a directory, expected a CSV file path")
-    if args.write_setup and pathlib.Path(args.write_setup).is_file():
-      raise ValueError(f"--write-setup {args.write_setup}: is a file, expected a folder")
+    if args.trial_log:
+      cmdline.check_output(args.trial_log, "--trial-log", "a CSV file")
+    if args.write_setup:
+      cmdline.check_output(args.write_setup, "--write-setup")
     cfg = SimRobotConfig(
       object=args.object,
       friction_range=_range(args.friction, "--friction"),

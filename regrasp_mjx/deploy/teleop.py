@@ -405,8 +405,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.cmd == "record":
       from regrasp_mjx.config import EnvConfig
 
-      if args.out.is_dir():
-        raise ValueError(f"--out {args.out}: is a directory, expected a demonstrations .npz path")
+      cmdline.check_output(args.out, "--out", "a demonstrations .npz")
 
       cfg = EnvConfig(object=args.object, obs_velocities=args.obs_velocities)
       with Recorder(cfg, bind=(args.host, args.port), seed=args.seed, clock=clock) as rec:
