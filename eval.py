@@ -11,7 +11,8 @@ action 0); the expert is always evaluated. Default grid: objects cuboid and cyli
 plus hammer, cuboid_real and cylinder_real, friction 0.1 0.3 0.5, mass 120 150 200 g (the
 hammer's own 255 g is not on it), 50 random goals from |G| in [30, 50] mm per cell. Each object
 and each combination of --grip-latency, --obs-noise and --obs-delay (static settings) is one
-compiled program; friction, mass and goals are traced and share it.
+compiled program; friction, mass and goals are traced and share it. An object's grid of more
+than --max-batch trials (policies x trials) runs in chunks of one shape through that program.
 
 The traced programs are kept in CACHE/regrasp_programs (``jax.export``) beside JAX's compilation
 cache (``--cache``), so a second invocation of the same grid shapes neither traces nor compiles.
@@ -68,6 +69,13 @@ def parse(argv=None) -> argparse.Namespace:
     "their number)",
   )
   p.add_argument("--seed", type=int, default=0, help="seed of the goals and noise keys")
+  p.add_argument(
+    "--max-batch",
+    type=int,
+    default=None,
+    help="most trials (policies x trials) one program call steps; an object's grid with more "
+    "runs in chunks of this size through one program (default 262,144 on a GPU, 16,384 on a CPU)",
+  )
   p.add_argument("--grip-latency", nargs="*", type=float, default=[0.0], help="grip latencies s")
   p.add_argument("--obs-noise", nargs="*", type=float, default=[0.0], help="obs noise std mm")
   p.add_argument("--obs-delay", nargs="*", type=int, default=[0], help="obs delays in steps")
@@ -133,6 +141,8 @@ def build(args: argparse.Namespace) -> tuple[Any, Any]:
     raise ValueError(f"--trials must be >= 1, got {args.trials}")
   if args.video < 0:
     raise ValueError(f"--video must be >= 0, got {args.video}")
+  if args.max_batch is not None and args.max_batch < 1:
+    raise ValueError(f"--max-batch must be >= 1, got {args.max_batch}")
   cmdline.check_output(args.out, "--out")
   cmdline.check_output(args.cache, "--cache")
   trials = args.trials
@@ -208,7 +218,7 @@ def main(argv=None) -> int:
 
   try:
     policies = ev.load_policies(args.policies)
-    evaluator = ev.Evaluator(program_dir=ev.program_store(args.cache))
+    evaluator = ev.Evaluator(program_dir=ev.program_store(args.cache), max_batch=args.max_batch)
     result = evaluator.sweep(policies, grid, env_cfg, video=args.video, log=print)
   except ValueError as e:
     print(f"error: {' '.join(str(e).split())}", file=sys.stderr)

@@ -167,6 +167,8 @@ class Grid:
       raise ValueError(f"mass values must be <= 5000 g, got {max(ms)}")
     if isinstance(self.trials, bool) or int(self.trials) != self.trials or self.trials < 1:
       raise ValueError(f"trials must be an integer >= 1, got {self.trials}")
+    if isinstance(self.seed, bool) or int(self.seed) != self.seed or not 0 <= self.seed < 2**32:
+      raise ValueError(f"seed must be an integer in [0, 2**32), got {self.seed}")
     if self.goals_mm is not None:
       if len(self.goals_mm) == 0:
         raise ValueError("empty goals axis: give at least one goal or leave --goals out")
@@ -819,7 +821,12 @@ class Evaluator:
   goals, seeds or policy weights included, runs without compiling.
   """
 
-  def __init__(self, program_dir: str | pathlib.Path | None = None):
+  def __init__(self, program_dir: str | pathlib.Path | None = None, max_batch: int | None = None):
+    if max_batch is not None and (isinstance(max_batch, bool) or int(max_batch) < 1):
+      raise ValueError(f"max_batch must be an integer >= 1, got {max_batch}")
+    self.max_batch = int(max_batch) if max_batch is not None else default_max_batch()
+    """Most trials (policies x trials) one program call steps at once: an object's grid with
+    more runs in chunks of at most this many, padded to one shape (one program)."""
     self._envs: dict[EnvConfig, Any] = {}
     self._programs: dict[tuple, Any] = {}
     self.program_dir = pathlib.Path(program_dir) if program_dir is not None else None
@@ -922,8 +929,9 @@ class Evaluator:
         f"goals must lie within +-{base.drop_distance_mm} mm (the drop distance), "
         f"got {list(grid.goals_mm)}"
       )
+    check_host_memory(grid, len(policies), base.episode_steps + base.settle_steps)
     groups = _groups(policies)
-    units = []  # (setting, object, cfg, trial arrays, video trials, [(group, args)])
+    units = []  # (setting, object, cfg, trial arrays, video trials, [(group, [chunk args])])
     for setting in grid.settings:
       for oi, obj in enumerate(grid.objects):
         cfg = _internal_config(base, obj, setting)
@@ -932,15 +940,19 @@ class Evaluator:
         jobs = []
         for group in groups:
           pb = stack_policies([policies[i] for i in group], cfg.obs_size)
-          args = (pb, trials["friction"], trials["mass_g"], trials["goal_mm"], trials["keys"], vk)
-          jobs.append((group, args))
+          size = chunk_size(len(trials["friction"]), len(group), self.max_batch)
+          jobs.append((group, [(pb, *c) for c in chunk_trials(trials, vk, size)]))
         units.append((setting, obj, cfg, trials, vk, jobs))
-    all_jobs = [(u[2], base.episode_steps, args) for u in units for _, args in u[5]]
+    all_jobs = [
+      (u[2], base.episode_steps, args) for u in units for _, chunks in u[5] for args in chunks
+    ]
     loaded0 = self.loaded
     n_compiled, compile_s = self.compile(all_jobs)
     if log and n_compiled:
       log(f"compiled {n_compiled} programs in {compile_s:.1f} s")
-    flat = [(ui, group, args) for ui, u in enumerate(units) for group, args in u[5]]
+    flat = [
+      (ui, group, args) for ui, u in enumerate(units) for group, chunks in u[5] for args in chunks
+    ]
 
     def execute(job):
       ui, group, args = job
@@ -957,14 +969,21 @@ class Evaluator:
       outs = [execute(job) for job in flat]
     run_s = time.perf_counter() - t0
     by_unit: dict[int, list] = {}
-    for (ui, group, _), (out, dt) in zip(flat, outs, strict=True):
-      by_unit.setdefault(ui, []).append((group, out))
-      if log:
-        setting, obj, _, trials = units[ui][:4]
-        log(
-          f"{obj}, {_setting_label(setting)}: {len(group)} policies x "
-          f"{len(trials['friction'])} trials, {int(out.steps)} steps in {dt:.2f} s"
-        )
+    done = iter(outs)
+    for ui, u in enumerate(units):
+      setting, obj, _, trials, vk, jobs = u
+      for group, chunks in jobs:
+        parts = [next(done) for _ in chunks]
+        out = join_chunks([o for o, _ in parts], len(group), len(trials["friction"]), vk)
+        by_unit.setdefault(ui, []).append((group, out))
+        if log:
+          n = len(chunks)
+          how = f" in {n} chunks of {chunks[0][1].shape[0]:,}" if n > 1 else ""
+          log(
+            f"{obj}, {_setting_label(setting)}: {len(group)} policies x "
+            f"{len(trials['friction'])} trials{how}, {int(out.steps)} steps in "
+            f"{sum(dt for _, dt in parts):.2f} s"
+          )
     runs, records = [], []
     for ui, (setting, obj, cfg, trials, vk, _) in enumerate(units):
       parts = by_unit[ui]
@@ -983,6 +1002,98 @@ class Evaluator:
       compiled=n_compiled,
       loaded=self.loaded - loaded0,
     )
+
+
+def host_bytes(grid: Grid, n_policies: int, steps: int) -> int:
+  """What a sweep's results hold in host memory: per policy and trial, the object's and the
+  wrist's trajectories ([steps + 1] float32 each) and the summary's ten fields; per trial
+  its inputs (friction, mass, goal, key); twice over while the chunks are joined."""
+  trials = len(grid.settings) * len(grid.objects) * grid.cells_per_object * grid.trials
+  return 2 * trials * (n_policies * (8 * (steps + 1) + 40) + 20)
+
+
+def available_memory() -> int | None:
+  """Bytes of memory free for this process (Linux: MemAvailable), None where unknown."""
+  try:
+    with open("/proc/meminfo") as f:
+      for line in f:
+        if line.startswith("MemAvailable:"):
+          return int(line.split()[1]) * 1024
+  except (OSError, ValueError, IndexError):
+    pass
+  return None
+
+
+def check_host_memory(grid: Grid, n_policies: int, steps: int) -> None:
+  """Refuses, before anything runs, a grid whose results would not fit in memory (a typo in
+  --trials would otherwise end in the kernel's out-of-memory kill, with nothing said)."""
+  need, free = host_bytes(grid, n_policies, steps), available_memory()
+  if free is not None and need > free:
+    trials = len(grid.settings) * len(grid.objects) * grid.cells_per_object * grid.trials
+    raise ValueError(
+      f"the grid's {trials:,} trials x {n_policies} policies need about {need / 2**30:.1f} GiB "
+      f"of host memory for their results, and {free / 2**30:.1f} GiB is free: use fewer "
+      "--trials, cells or policies"
+    )
+
+
+def default_max_batch() -> int:
+  """Trials per program call by default: 262,144 on an accelerator, where the simulation's
+  throughput peaks at 65,536-131,072 environments (BENCHMARKS.md) and one MJX environment's
+  state is tens of KB; 16,384 on a CPU, which steps fewer at once no faster."""
+  return 16_384 if jax.default_backend() == "cpu" else 262_144
+
+
+def chunk_size(k: int, n_policies: int, max_batch: int) -> int:
+  """Trials per chunk: all k when n_policies x k fits in max_batch, else as many as fit (at
+  least one), evened out over the chunks so that padding stays under one trial per chunk."""
+  cap = max(1, max_batch // n_policies)
+  if k <= cap:
+    return k
+  chunks = -(-k // cap)
+  return -(-k // chunks)
+
+
+def chunk_trials(trials: dict[str, np.ndarray], vk: np.ndarray, size: int) -> list[tuple]:
+  """One object's trial arrays cut into chunks of ``size`` trials, the last padded with copies
+  of trial 0 (their results are dropped), each with its recorded trials' local indices: one
+  length for every chunk, those outside it pointing at trial 0."""
+  k = len(trials["friction"])
+  if size >= k:
+    return [(trials["friction"], trials["mass_g"], trials["goal_mm"], trials["keys"], vk)]
+  pad = -k % size
+  idx = np.concatenate([np.arange(k), np.zeros(pad, int)])
+  out = []
+  for start in range(0, k + pad, size):
+    part = idx[start : start + size]
+    local = np.where((vk >= start) & (vk < start + size), vk - start, 0).astype(np.int32)
+    out.append(tuple(trials[f][part] for f in ("friction", "mass_g", "goal_mm", "keys")) + (local,))
+  return out
+
+
+def join_chunks(outs: Sequence[Any], n_policies: int, k: int, vk: np.ndarray) -> RolloutOutput:
+  """The chunks' outputs (host arrays) as one rollout over all k trials, padding dropped."""
+  if len(outs) == 1:
+    return outs[0]
+  size = np.asarray(outs[0].summary.grip_step).shape[0] // n_policies
+
+  def per_trial(get, lead):  # [..., P * size] per chunk -> [..., P * k]
+    x = np.concatenate([np.asarray(get(o)).reshape(*lead, n_policies, size) for o in outs], -1)
+    return x[..., :k].reshape(*lead, n_policies * k)
+
+  t1 = np.asarray(outs[0].object_mm).shape[0]
+  qpos = np.array(outs[0].qpos)
+  for r, trial in enumerate(np.asarray(vk)):
+    qpos[:, :, r] = np.asarray(outs[int(trial) // size].qpos)[:, :, r]
+  return RolloutOutput(
+    summary=TrialSummary(
+      *(per_trial(lambda o, f=f: getattr(o.summary, f), ()) for f in TrialSummary._fields)
+    ),
+    object_mm=per_trial(lambda o: o.object_mm, (t1,)),
+    wrist_rad=per_trial(lambda o: o.wrist_rad, (t1,)),
+    qpos=qpos,
+    steps=max(int(o.steps) for o in outs),
+  )
 
 
 def _merge(obj, setting, policies, trials, vk, parts, ctrl_dt) -> ObjectRun:

@@ -142,7 +142,9 @@ def load_run_state(source: str | pathlib.Path):
     raise ValueError(f"{run_dir}: no config.json; not a regrasp_mjx run folder")
   try:
     cfg = TrainConfig.from_dict(json.loads(cfg_path.read_text()))
-  except (json.JSONDecodeError, TypeError) as e:
+  except UnicodeDecodeError as e:
+    raise ValueError(f"{cfg_path}: not a valid run config (not UTF-8 text)") from e
+  except (json.JSONDecodeError, TypeError, AttributeError) as e:
     raise ValueError(f"{cfg_path}: not a valid run config ({e})") from e
   trainer = training.make_trainer(cfg)
   template = training.jit_init(trainer).eval_shape(training.seed_keys(cfg))

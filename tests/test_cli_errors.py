@@ -107,6 +107,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (export + [folder, "--out", str(d / "p.npz"), "--seed-index", "-1"], "--seed-index -1"),
     (export + [folder, "--out", folder], (folder, "is a directory")),
     (export + [folder, "--out", f"{under}.npz"], below),
+    (export + [str(d / "run"), "--out", str(d / "p.npz")], "run/config.json: not a valid run"),
     (export + [str(POLICY), "--out", str(d / "p.npz")], "not a checkpoint in a run folder"),
     (export + [folder], "the following arguments are required: --out"),
     # python -m regrasp_mjx.demos record|validate
@@ -125,6 +126,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (deploy_with(policy=folder), (folder, "is a directory")),
     (deploy_with(calibration=folder), (folder, "Is a directory")),
     (deploy_with(marker=missing), (missing, "No such file")),
+    (deploy_with(marker=str(d / "pickle.npz")), ("pickle.npz", "not a text JSON file")),
     (deploy_with(log=folder), (folder, "is a directory")),
     (deploy_with(summary=folder), (folder, "is a directory")),
     (deploy_with(log=f"{under}.csv"), below),

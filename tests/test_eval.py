@@ -214,6 +214,73 @@ def test_program_store_survives_a_corrupt_file(swept, tmp_path):
   assert [f.name for f in tmp_path.iterdir()] == [stored.name]  # no temporary left behind
 
 
+def test_chunked_sweep_matches_one_batch(swept, evaluator):
+  """A grid bigger than max_batch runs in chunks through one program and gives the same trials.
+
+  The fixture's 3 policies x 4 trials with max_batch 6: two chunks of 2 trials (one new program).
+  """
+  chunked = ev.Evaluator(program_dir=_program_dir(), max_batch=6)
+  chunked._envs = evaluator._envs  # the same MJX model, no second build
+  res = chunked.sweep(swept.policies, ev.Grid(**TINY))
+  assert res.compiled + res.loaded >= 1 and res.programs == 1
+  a, b = swept.runs[0], res.runs[0]
+  for f in ("grip_step", "end_step", "paper_end_step", "settled_success", "paper_dropped"):
+    np.testing.assert_array_equal(a.summary[f], b.summary[f], err_msg=f)
+  for f in ("paper_error_mm", "settled_error_mm"):
+    np.testing.assert_allclose(a.summary[f], b.summary[f], atol=1e-4, err_msg=f)
+  np.testing.assert_allclose(a.object_mm, b.object_mm, atol=1e-4)
+  assert [r["success"] for r in res.records] == [r["success"] for r in swept.records]
+  assert a.loop_steps == b.loop_steps
+
+
+def test_chunks_pad_and_join_on_the_host():
+  """chunk_trials pads the last chunk with trial 0 and points recorded trials at their chunk;
+  join_chunks drops the padding and takes each recorded trial from its own chunk."""
+  k, n_pol, t1, nq = 5, 2, 3, 2
+  assert ev.chunk_size(5, 2, 100) == 5
+  assert ev.chunk_size(5, 2, 4) == 2  # 2 per chunk fit; 3 chunks of 2 (one padded)
+  assert ev.chunk_size(1000, 3, 1000) == 250  # 333 fit: 4 chunks, evened out to 250
+  trials = {
+    "friction": np.arange(k, dtype=np.float32),
+    "mass_g": np.arange(k, dtype=np.float32) + 100,
+    "goal_mm": np.arange(k, dtype=np.float32) - 50,
+    "keys": np.arange(2 * k, dtype=np.uint32).reshape(k, 2),
+  }
+  vk = np.array([1, 4], np.int32)
+  chunks = ev.chunk_trials(trials, vk, 2)
+  assert len(chunks) == 3
+  np.testing.assert_array_equal(chunks[2][0], [4.0, 0.0])  # padded with trial 0
+  np.testing.assert_array_equal([c[4] for c in chunks], [[1, 0], [0, 0], [0, 0]])
+  assert ev.chunk_trials(trials, vk, 5)[0][4] is vk
+
+  def fake(c):  # what the program would return for chunk c: values that name their trial
+    fr = c[0]
+    per = np.concatenate([fr + 10 * p for p in range(n_pol)])  # [P * size]
+    summary = ev.TrialSummary(*[per + i for i in range(len(ev.TrialSummary._fields))])
+    traj = np.stack([per * (t + 1) for t in range(t1)])
+    q = np.zeros((t1, n_pol, len(vk), nq)) + fr[c[4]][None, None, :, None]
+    return ev.RolloutOutput(summary, traj, -traj, q, np.int32(len(fr)))
+
+  joined = ev.join_chunks([fake(c) for c in chunks], n_pol, k, vk)
+  whole = fake(ev.chunk_trials(trials, vk, 5)[0])
+  for f in ev.TrialSummary._fields:
+    np.testing.assert_array_equal(getattr(joined.summary, f), getattr(whole.summary, f))
+  np.testing.assert_array_equal(joined.object_mm, whole.object_mm)
+  np.testing.assert_array_equal(joined.wrist_rad, whole.wrist_rad)
+  np.testing.assert_array_equal(joined.qpos, whole.qpos)  # trials 1 and 4, from chunks 0 and 2
+
+
+def test_a_grid_too_big_for_memory_is_refused_before_it_runs():
+  grid = ev.Grid(objects=("cuboid",), trials=10**9)
+  with pytest.raises(ValueError, match=r"need about .* GiB of host memory .* use fewer --trials"):
+    ev.check_host_memory(grid, 2, 175)
+  ev.check_host_memory(ev.Grid(**TINY), 3, 175)  # the fixture's grid fits
+  with pytest.raises(ValueError, match="seed must be an integer"):
+    ev.Grid(**{**TINY, "seed": -1})
+  with pytest.raises(ValueError, match="max_batch must be"):
+    ev.Evaluator(max_batch=0)
+
+
 def test_jnp_policy_matches_the_numpy_runtime(policy_file, tmp_path):
   """The sweep's MLP (zero-padded to a wider policy's width) acts as the deployment runtime."""
   wide = _save_random_policy(tmp_path / "wide.npz", hidden=(32, 24), seed=1)

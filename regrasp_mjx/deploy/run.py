@@ -371,6 +371,8 @@ class MarkerSetup:
     where = f"marker setup {path}"
     try:
       obj = json.loads(pathlib.Path(path).read_text())
+    except UnicodeDecodeError as e:
+      raise ValueError(f"{where}: not a text JSON file ({e.reason} at byte {e.start})") from e
     except (OSError, json.JSONDecodeError) as e:
       raise ValueError(f"{where}: {e}") from e
     if not isinstance(obj, dict) or obj.get("format") != MARKER_FORMAT:
