@@ -156,8 +156,10 @@ PY
         python3 bench/ppo_race.py --run "/tmp/run_flags$i" --log "/tmp/flags$i.txt" 2>&1 | tee -a "$out/log.txt"
       done ;;
     ppo_solo)
-      # regrasp_mjx PPO alone, as ppo_race runs it (fresh compilation cache, PPO_ENV flags), to 0.95.
-      ppo_timed solo ${PPO_S:-120} --epochs ${RACE_EPOCHS:-16} --target-success 0.95 | tee -a "$out/log.txt" ;;
+      # regrasp_mjx PPO alone, as ppo_race runs it (fresh compilation cache, PPO_ENV flags), to 0.95,
+      # seed SEED (default 0); metrics to $out/metrics_ppo_soloSEED.csv.
+      ppo_timed solo${SEED:-0} ${PPO_S:-120} --epochs ${RACE_EPOCHS:-16} --target-success 0.95 --seed ${SEED:-0} \
+        | tee -a "$out/log.txt" ;;
     profile)
       # Where the epoch's device time goes (jax.profiler trace, attributed by named scope).
       # Command buffers (CUDA graphs) hide their kernels from the trace: off while profiling.
