@@ -671,7 +671,8 @@ class ObjectRun:
   """[T + 1, P, R, nq]"""
   ctrl_dt: float
   loop_steps: int
-  """Control steps the program ran (its slowest trial's end): every trial is stepped this often."""
+  """Control steps the program ran (its slowest trial's end): every trial is stepped this often
+  (run in chunks, the slowest chunk's: the others stepped fewer)."""
 
 
 @dataclasses.dataclass
