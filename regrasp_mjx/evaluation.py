@@ -1009,8 +1009,12 @@ def host_bytes(grid: Grid, n_policies: int, steps: int) -> int:
   """What a sweep's results hold in host memory: per policy and trial, the object's and the
   wrist's trajectories ([steps + 1] float32 each) and the summary's ten fields; per trial
   its inputs (friction, mass, goal, key); twice over while the chunks are joined."""
-  trials = len(grid.settings) * len(grid.objects) * grid.cells_per_object * grid.trials
-  return 2 * trials * (n_policies * (8 * (steps + 1) + 40) + 20)
+  return 2 * grid_trials(grid) * (n_policies * (8 * (steps + 1) + 40) + 20)
+
+
+def grid_trials(grid: Grid) -> int:
+  """Trials of one policy over the whole grid: settings x objects x cells x trials."""
+  return len(grid.settings) * len(grid.objects) * grid.cells_per_object * grid.trials
 
 
 def available_memory() -> int | None:
@@ -1030,9 +1034,8 @@ def check_host_memory(grid: Grid, n_policies: int, steps: int) -> None:
   --trials would otherwise end in the kernel's out-of-memory kill, with nothing said)."""
   need, free = host_bytes(grid, n_policies, steps), available_memory()
   if free is not None and need > free:
-    trials = len(grid.settings) * len(grid.objects) * grid.cells_per_object * grid.trials
     raise ValueError(
-      f"the grid's {trials:,} trials x {n_policies} policies need about {need / 2**30:.1f} GiB "
+      f"the grid's {grid_trials(grid):,} trials x {n_policies} policies need about {need / 2**30:.1f} GiB "
       f"of host memory for their results, and {free / 2**30:.1f} GiB is free: use fewer "
       "--trials, cells or policies"
     )
