@@ -141,8 +141,7 @@ def build(args: argparse.Namespace) -> tuple[Any, Any]:
     raise ValueError(f"--trials must be >= 1, got {args.trials}")
   if args.video < 0:
     raise ValueError(f"--video must be >= 0, got {args.video}")
-  if args.max_batch is not None and args.max_batch < 1:
-    raise ValueError(f"--max-batch must be >= 1, got {args.max_batch}")
+  ev.check_max_batch(args.max_batch, "--max-batch")
   cmdline.check_output(args.out, "--out")
   cmdline.check_output(args.cache, "--cache")
   trials = args.trials

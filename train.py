@@ -99,10 +99,7 @@ def main(argv=None) -> int:
       cfg_path = args.resume / "config.json"
       if not cfg_path.is_file():
         raise ValueError(f"--resume {args.resume}: no config.json there; not a run folder")
-      try:
-        cfg = TrainConfig.from_dict(json.loads(cfg_path.read_text()))
-      except (ValueError, TypeError, AttributeError) as e:  # JSON, UTF-8 and field errors
-        raise ValueError(f"{cfg_path}: not a valid run config ({e})") from e
+      cfg = TrainConfig.load(cfg_path)
       if args.__dict__.get("top.epochs") is not None:
         import dataclasses
 

@@ -7,7 +7,9 @@ Trainer configs live beside their trainers; every config is written as JSON next
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import pathlib
 from typing import Any
 
 from regrasp_mjx import assets
@@ -462,6 +464,18 @@ class TrainConfig:
 
   def to_dict(self) -> dict[str, Any]:
     return dataclasses.asdict(self)
+
+  @classmethod
+  def load(cls, path: str | pathlib.Path) -> TrainConfig:
+    """A run's ``config.json``; ValueError naming the file when it is not one (not UTF-8, not
+    JSON, unknown or mistyped fields)."""
+    path = pathlib.Path(path)
+    try:
+      return cls.from_dict(json.loads(path.read_text()))
+    except UnicodeDecodeError as e:
+      raise ValueError(f"{path}: not a valid run config (not UTF-8 text)") from e
+    except (ValueError, TypeError, AttributeError) as e:  # JSON and field errors
+      raise ValueError(f"{path}: not a valid run config ({e})") from e
 
   @classmethod
   def from_dict(cls, d: dict[str, Any]) -> TrainConfig:

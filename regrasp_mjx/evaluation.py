@@ -823,8 +823,7 @@ class Evaluator:
   """
 
   def __init__(self, program_dir: str | pathlib.Path | None = None, max_batch: int | None = None):
-    if max_batch is not None and (isinstance(max_batch, bool) or int(max_batch) < 1):
-      raise ValueError(f"max_batch must be an integer >= 1, got {max_batch}")
+    check_max_batch(max_batch)
     self.max_batch = int(max_batch) if max_batch is not None else default_max_batch()
     """Most trials (policies x trials) one program call steps at once: an object's grid with
     more runs in chunks of at most this many, padded to one shape (one program)."""
@@ -1041,10 +1040,17 @@ def check_host_memory(grid: Grid, n_policies: int, steps: int) -> None:
     )
 
 
+def check_max_batch(value: int | None, name: str = "max_batch") -> None:
+  """ValueError unless ``value`` is None (the default) or an integer >= 1."""
+  if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
+    raise ValueError(f"{name} must be an integer >= 1, got {value}")
+
+
 def default_max_batch() -> int:
   """Trials per program call by default: 262,144 on an accelerator, where the simulation's
-  throughput peaks at 65,536-131,072 environments (BENCHMARKS.md) and one MJX environment's
-  state is tens of KB; 16,384 on a CPU, which steps fewer at once no faster."""
+  throughput peaks at 65,536-131,072 environments (H100, BENCHMARKS.md); 16,384 on a CPU,
+  where 256 environments already step fewer per second than 64 (2-core CPU) and a sweep of
+  10,000 policy-trials peaked at 1.3 GB resident (`/usr/bin/time`, 2-core CPU)."""
   return 16_384 if jax.default_backend() == "cpu" else 262_144
 
 

@@ -133,19 +133,14 @@ def load_run_state(source: str | pathlib.Path):
     raise ValueError(f"{source}: no such run folder or checkpoint")
   run_dir = source if source.is_dir() else source.parent.parent
   cfg_path = run_dir / "config.json"
-  if not cfg_path.is_file() and not source.is_dir():
+  if not cfg_path.is_file():
+    if source.is_dir():
+      raise ValueError(f"{run_dir}: no config.json; not a regrasp_mjx run folder")
     raise ValueError(
       f"{source}: not a checkpoint in a run folder (no {cfg_path}); expected a run folder or "
       "RUN/checkpoints/ckpt_N.npz (an exported policy .npz is already the end product)"
     )
-  if not cfg_path.is_file():
-    raise ValueError(f"{run_dir}: no config.json; not a regrasp_mjx run folder")
-  try:
-    cfg = TrainConfig.from_dict(json.loads(cfg_path.read_text()))
-  except UnicodeDecodeError as e:
-    raise ValueError(f"{cfg_path}: not a valid run config (not UTF-8 text)") from e
-  except (json.JSONDecodeError, TypeError, AttributeError) as e:
-    raise ValueError(f"{cfg_path}: not a valid run config ({e})") from e
+  cfg = TrainConfig.load(cfg_path)
   trainer = training.make_trainer(cfg)
   template = training.jit_init(trainer).eval_shape(training.seed_keys(cfg))
   if source.is_dir():

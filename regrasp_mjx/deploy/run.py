@@ -1171,8 +1171,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for flag, out in (("--log", args.log), ("--summary", args.summary)):
       if out:
         cmdline.check_output(out, flag, "a file")
-      if out and not pathlib.Path(out).parent.is_dir():
-        raise ValueError(f"{flag} {out}: folder {pathlib.Path(out).parent} does not exist")
+        if not pathlib.Path(out).parent.is_dir():  # this command makes no folders
+          raise ValueError(f"{flag} {out}: folder {pathlib.Path(out).parent} does not exist")
     policy = load_policy(args.policy)
     calib = CameraCalibration.load(args.calibration)
     if args.marker:
