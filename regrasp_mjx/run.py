@@ -90,9 +90,12 @@ def compile_fns(trainer: training.Trainer, state, meanwhile=None):
 
   The two programs are lowered in turn, each compiled as soon as it is lowered: XLA compiles
   outside the GIL and each program holds a full physics step, so with cores to spare the
-  evaluation's tracing and both compilations overlap. ``meanwhile()``, if given, is called once
-  both are compiling (``train`` makes its fresh state then: a small program of its own).
-  Returns (epoch, evaluate, what ``meanwhile`` returned).
+  evaluation's tracing and both compilations overlap. ``meanwhile(wait_evaluate)``, if given, is
+  called once both are compiling, with a function that waits for the evaluation's program and
+  returns it: ``train`` makes its fresh state then (a small program of its own) and evaluates the
+  untrained policy as soon as the evaluation has compiled, while the epoch may still be compiling
+  (on a GPU without autotuning the evaluation compiles first).
+  Returns (epoch, evaluate, what ``meanwhile`` returned, seconds until both had compiled).
   """
   # Fields that only steer the host loop do not change the programs: runs that differ only in
   # them (a resumed run, a longer one) reuse what this process already compiled.
@@ -108,22 +111,31 @@ def compile_fns(trainer: training.Trainer, state, meanwhile=None):
     json.dumps(dataclasses.replace(trainer.cfg, **host_only).to_dict(), sort_keys=True),
     str(jax.tree.map(lambda x: (x.shape, str(x.dtype), str(x.sharding)), spec)),
   )
+  t0 = time.perf_counter()
   extra = None
   if key in _COMPILED:
-    return (*_COMPILED[key], meanwhile and meanwhile())
+    epoch, evaluate = _COMPILED[key]
+    return epoch, evaluate, meanwhile and meanwhile(lambda: evaluate), 0.0
   keys = jax.ShapeDtypeStruct((trainer.cfg.seeds, 2), np.uint32)
   cfg = trainer.cfg
+  done = []  # when each program finished compiling (perf_counter)
+
+  def compile_timed(lowered):
+    out = lowered.compile()
+    done.append(time.perf_counter())
+    return out
+
   with ThreadPoolExecutor(2) as pool:
     # The epoch compiles while the evaluation is traced (tracing holds the GIL, XLA does not).
     epoch_fn = training.over_seeds(trainer.epoch, cfg.seeds, cfg.num_envs)
-    epoch = pool.submit(jax.jit(epoch_fn, donate_argnums=0).lower(spec).compile)
+    epoch = pool.submit(compile_timed, jax.jit(epoch_fn, donate_argnums=0).lower(spec))
     evaluate_fn = training.over_seeds(trainer.evaluate, cfg.seeds, cfg.eval_envs)
-    evaluate = pool.submit(jax.jit(evaluate_fn).lower(spec, keys).compile)
+    evaluate = pool.submit(compile_timed, jax.jit(evaluate_fn).lower(spec, keys))
     if meanwhile is not None:
-      extra = meanwhile()
+      extra = meanwhile(evaluate.result)
     epoch, evaluate = epoch.result(), evaluate.result()
   _COMPILED[key] = (epoch, evaluate)
-  return epoch, evaluate, extra
+  return epoch, evaluate, extra, max(done) - t0
 
 
 def load_run_state(source: str | pathlib.Path):
@@ -234,39 +246,36 @@ def train(
   elif resume:
     log(f"no valid checkpoint in {ckpt_dir}; starting from scratch")
   # A fresh state (a small program of its own: 3 s of compiling on an H200) is made while the
-  # programs compile for the template's shapes.
+  # programs compile for the template's shapes, and the untrained policy is evaluated (epoch 0,
+  # so every curve starts where learning started) as soon as the evaluation has compiled.
+  eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
   t0 = time.perf_counter()
   setup_s = t0 - wall0
+  eval_s, first = 0.0, None
   if found is None:
 
-    def fresh():
-      return jax.block_until_ready(training.shard_batch(init(training.seed_keys(cfg))))
+    def fresh_and_evaluated(wait_evaluate):
+      ts = jax.block_until_ready(training.shard_batch(init(training.seed_keys(cfg))))
+      evaluate = wait_evaluate()
+      t1 = time.perf_counter()
+      em = jax.device_get(evaluate(ts, jax.random.split(eval_key, cfg.seeds)))
+      return ts, em, time.perf_counter() - t1, time.perf_counter()
 
-    epoch_fn, evaluate, ts = compile_fns(trainer, template, fresh)
+    epoch_fn, evaluate, (ts, em, eval_s, first), compile_s = compile_fns(
+      trainer, template, fresh_and_evaluated
+    )
   else:
-    epoch_fn, evaluate, _ = compile_fns(trainer, template)
+    epoch_fn, evaluate, _, compile_s = compile_fns(trainer, template)
     ts = training.shard_batch(ts)
-  compile_s = time.perf_counter() - t0
   log(
     f"compiled in {compile_s:.1f} s ({jax.devices()[0].device_kind}, {len(jax.devices())} device(s))"
   )
-  eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
-  eval_s = 0.0
-  if start_epoch == 0:
-    # Epoch 0: the untrained policy, so every curve starts where learning started.
-    t0 = time.perf_counter()
-    em = jax.device_get(evaluate(ts, jax.random.split(eval_key, cfg.seeds)))
-    eval_s += time.perf_counter() - t0
+  if first is not None:
     rows = _scalar_rows(
       0,
       {**em, "env_steps": np.zeros(cfg.seeds)},
       cfg.seeds,
-      {
-        "wall_s": round(time.perf_counter() - wall0, 3),
-        "train_s": 0.0,
-        "env_steps": 0.0,
-        "episodes": 0.0,
-      },
+      {"wall_s": round(first - wall0, 3), "train_s": 0.0, "env_steps": 0.0, "episodes": 0.0},
     )
 
   host0 = time.perf_counter()

@@ -121,13 +121,20 @@ def test_compile_fns_calls_meanwhile_once_and_returns_its_result(monkeypatch):
     evaluate=lambda ts, key: {"eval/success": ts.mean() + key.sum() * 0.0},
   )
   state = jnp.ones((1, 4))
+  keys = jnp.zeros((1, 2), jnp.uint32)
   calls = []
-  epoch, evaluate, made = run.compile_fns(trainer, state, lambda: calls.append(1) or "state")
-  assert made == "state" and calls == [1]
-  assert float(evaluate(state, jnp.zeros((1, 2), jnp.uint32))["eval/success"][0]) == 1.0
-  # A second call is served from the cache and still calls meanwhile.
-  again = run.compile_fns(trainer, state, lambda: "again")
-  assert again == (epoch, evaluate, "again")
+
+  def meanwhile(wait_evaluate):
+    # The evaluation's program, usable while the epoch may still be compiling.
+    calls.append(float(wait_evaluate()(state, keys)["eval/success"][0]))
+    return "state"
+
+  epoch, evaluate, made, compile_s = run.compile_fns(trainer, state, meanwhile)
+  assert made == "state" and calls == [1.0] and compile_s > 0.0
+  assert float(evaluate(state, keys)["eval/success"][0]) == 1.0
+  # A second call is served from the cache (nothing compiles) and still calls meanwhile.
+  again = run.compile_fns(trainer, state, lambda wait: wait() is evaluate and "again")
+  assert again == (epoch, evaluate, "again", 0.0)
   out, m = epoch(state)
   assert out.tolist() == [[2.0] * 4] and float(m["n"][0]) == 4.0
 
