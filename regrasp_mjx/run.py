@@ -94,7 +94,8 @@ def compile_fns(trainer: training.Trainer, state, meanwhile=None):
   called once both are compiling, with a function that waits for the evaluation's program and
   returns it: ``train`` makes its fresh state then (a small program of its own) and evaluates the
   untrained policy as soon as the evaluation has compiled, while the epoch may still be compiling
-  (on a GPU without autotuning the evaluation compiles first).
+  (on a GPU without autotuning the evaluation compiles first; on the 2-core CPU the epoch does,
+  so there nothing changes).
   Returns (epoch, evaluate, what ``meanwhile`` returned, seconds until both had compiled).
   """
   # Fields that only steer the host loop do not change the programs: runs that differ only in
