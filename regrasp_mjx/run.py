@@ -68,13 +68,16 @@ class RunResult:
   epochs: int
   env_steps: float
   compile_s: float
+  """Seconds from the start of compiling until the epoch and the evaluation had both compiled
+  (0 where this process had compiled them already)."""
   train_s: float
   """Seconds in the compiled epochs (results on the host)."""
   wall_s: float
   time_to_target_s: float | None
   steps_to_target: float | None
   eval_s: float = 0.0
-  """Seconds in the evaluations, the epoch-0 one included."""
+  """Seconds in the evaluations, the epoch-0 one included (on a GPU it can overlap the end of
+  ``compile_s``: it starts as soon as the evaluation's program has compiled)."""
   host_s: float = 0.0
   """Seconds of the host loop's own work: logging, checkpoints, the plot and the export."""
   setup_s: float = 0.0
@@ -252,7 +255,7 @@ def train(
   eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
   t0 = time.perf_counter()
   setup_s = t0 - wall0
-  eval_s, first = 0.0, None
+  eval_s, evaluated_at = 0.0, None
   if found is None:
 
     def fresh_and_evaluated(wait_evaluate):
@@ -262,7 +265,7 @@ def train(
       em = jax.device_get(evaluate(ts, jax.random.split(eval_key, cfg.seeds)))
       return ts, em, time.perf_counter() - t1, time.perf_counter()
 
-    epoch_fn, evaluate, (ts, em, eval_s, first), compile_s = compile_fns(
+    epoch_fn, evaluate, (ts, em, eval_s, evaluated_at), compile_s = compile_fns(
       trainer, template, fresh_and_evaluated
     )
   else:
@@ -271,12 +274,12 @@ def train(
   log(
     f"compiled in {compile_s:.1f} s ({jax.devices()[0].device_kind}, {len(jax.devices())} device(s))"
   )
-  if first is not None:
+  if evaluated_at is not None:
     rows = _scalar_rows(
       0,
       {**em, "env_steps": np.zeros(cfg.seeds)},
       cfg.seeds,
-      {"wall_s": round(first - wall0, 3), "train_s": 0.0, "env_steps": 0.0, "episodes": 0.0},
+      {"wall_s": round(evaluated_at - wall0, 3), "train_s": 0.0, "env_steps": 0.0, "episodes": 0.0},
     )
 
   host0 = time.perf_counter()
