@@ -18,9 +18,9 @@ wall_since() {
   python3 -c "print(f'process wall-clock (python start to exit): {$(date +%s.%N) - $1:.1f} s')"
 }
 
-# flag_sets DEFAULT: FLAG_SETS (';'-separated XLA_FLAGS strings; DEFAULT when unset) into the
-# array sets.
-flag_sets() { IFS=';' read -ra sets <<< "${FLAG_SETS:-$1}"; }
+# split_sets TEXT: TEXT's ';'-separated XLA_FLAGS strings into the array sets; an empty TEXT
+# gives one empty set, not none.
+split_sets() { IFS=';' read -ra sets <<< "$1"; [ ${#sets[@]} -eq 0 ] && sets=(""); }
 
 # ppo_timed NAME TIMEOUT FLAGS...: regrasp_mjx PPO on the gpu preset with PPO_ENV's flags and a
 # fresh compilation cache, timed from process start to exit; metrics to $out/metrics_ppo_NAME.csv.
@@ -31,6 +31,35 @@ ppo_timed() {
     --out "/tmp/run_ppo_$name" --cache "/tmp/jaxcache_${name}_$RANDOM" 2>&1 | grep --line-buffered -v warp
   wall_since "$t0"
   cp "/tmp/run_ppo_$name/metrics.csv" "$out/metrics_ppo_$name.csv"
+}
+
+# race SEEDS EPOCHS PPO_S BRAX_S: per seed, regrasp_mjx PPO to 0.95 (EPOCHS at most) under each
+# of FLAG_SETS (given to train.py as XLA_FLAGS; it adds cmdline.FAST_COMPILE_FLAGS unless they set
+# those flags), then Brax PPO over EPOCHS' env steps under each of BRAX_SETS, each trainer alone on
+# the card; one ppo_race table per pair. Unset, either is one set: the environment's XLA_FLAGS.
+race() {
+  local epochs=$2 i j s
+  split_sets "${BRAX_SETS:-${XLA_FLAGS:-}}"; local bsets=("${sets[@]}")
+  split_sets "${FLAG_SETS:-}"
+  for s in $1; do
+    for i in "${!sets[@]}"; do
+      PPO_XLA="${sets[$i]}" ppo_timed seed${s}_f$i $3 --epochs $epochs --target-success 0.95 --seed $s \
+        > "$out/ppo_seed${s}_f$i.txt"
+    done
+    for j in "${!bsets[@]}"; do
+      XLA_FLAGS="${bsets[$j]}" timeout $4 python3 bench/brax_ppo.py --randomize ${BRAX_ENV:-} --seed $s \
+        --timesteps $((epochs * 262144)) --evals $((epochs / 2 + 1)) --out "$out/brax_ppo_seed${s}_b$j.json" 2>&1 \
+        | grep --line-buffered -v warp | grep -v "^W1" > "$out/brax_seed${s}_b$j.txt"
+    done
+    for i in "${!sets[@]}"; do
+      grep -E "^compiled in|^compile " "$out/ppo_seed${s}_f$i.txt" | tee -a "$out/log.txt"
+      for j in "${!bsets[@]}"; do
+        echo "--- seed $s, ours XLA_FLAGS='${sets[$i]}', Brax XLA_FLAGS='${bsets[$j]}'" | tee -a "$out/log.txt"
+        python3 bench/ppo_race.py --run "/tmp/run_ppo_seed${s}_f$i" --log "$out/ppo_seed${s}_f$i.txt" \
+          --brax "$out/brax_ppo_seed${s}_b$j.json" 2>&1 | tee -a "$out/log.txt"
+      done
+    done
+  done
 }
 
 for job in "$@"; do
@@ -108,43 +137,11 @@ for job in "$@"; do
       python3 bench/ppo_race.py --run /tmp/run_ppo_race --log "$out/ppo_race.txt" --brax "$out/brax_ppo_race.json" \
         --out "$out/ppo_race.json" 2>&1 | tee -a "$out/log.txt" ;;
     race_seeds)
-      # The race's other seeds (SEEDS, default 1 2 3), each trainer alone on the card: ours stops at
-      # 0.95 (RACE_EPOCHS at most), Brax runs RACE_EPOCHS' env steps; one table per seed.
-      epochs=${RACE_EPOCHS:-12}
-      for s in ${SEEDS:-1 2 3}; do
-        ppo_timed seed$s ${PPO_S:-120} --epochs $epochs --target-success 0.95 --seed $s > "/tmp/ppo_seed$s.txt"
-        timeout ${BRAX_S:-150} python3 bench/brax_ppo.py --randomize ${BRAX_ENV:-} --seed $s --timesteps $((epochs * 262144)) \
-          --evals $((epochs / 2 + 1)) --out "$out/brax_ppo_seed$s.json" 2>&1 | grep --line-buffered -v warp | grep -v "^W1" > /tmp/brax_seed$s.txt
-        python3 bench/ppo_race.py --run /tmp/run_ppo_seed$s --log "/tmp/ppo_seed$s.txt" --brax "$out/brax_ppo_seed$s.json" 2>&1 | tee -a "$out/log.txt"
-      done ;;
+      # The race, seeds SEEDS (default 1 2 3), up to 12 epochs.
+      race "${SEEDS:-1 2 3}" ${RACE_EPOCHS:-12} ${PPO_S:-120} ${BRAX_S:-150} ;;
     race_flags)
-      # The race under several XLA settings: per seed of SEEDS (default 3 0), regrasp_mjx PPO under
-      # each of FLAG_SETS (';'-separated, given to train.py as XLA_FLAGS; it adds
-      # cmdline.FAST_COMPILE_FLAGS unless they set those flags), then Brax PPO under each of
-      # BRAX_SETS (';'-separated; default one run at XLA's own), a table for each pair.
-      epochs=${RACE_EPOCHS:-6}
-      flag_sets ""
-      IFS=';' read -ra bsets <<< "${BRAX_SETS:-}"
-      [ ${#bsets[@]} -eq 0 ] && bsets=("")
-      for s in ${SEEDS:-3 0}; do
-        for i in "${!sets[@]}"; do
-          PPO_XLA="${sets[$i]}" ppo_timed seed${s}_f$i ${PPO_S:-80} --epochs $epochs --target-success 0.95 --seed $s \
-            > "$out/ppo_seed${s}_f$i.txt"
-        done
-        for j in "${!bsets[@]}"; do
-          XLA_FLAGS="${bsets[$j]}" timeout ${BRAX_S:-110} python3 bench/brax_ppo.py --randomize ${BRAX_ENV:-} --seed $s \
-            --timesteps $((epochs * 262144)) --evals $((epochs / 2 + 1)) --out "$out/brax_ppo_seed${s}_b$j.json" 2>&1 \
-            | grep --line-buffered -v warp | grep -v "^W1" > "$out/brax_seed${s}_b$j.txt"
-        done
-        for i in "${!sets[@]}"; do
-          grep -E "^compiled in|^compile " "$out/ppo_seed${s}_f$i.txt" | tee -a "$out/log.txt"
-          for j in "${!bsets[@]}"; do
-            echo "--- seed $s, ours XLA_FLAGS='${sets[$i]}', Brax XLA_FLAGS='${bsets[$j]}'" | tee -a "$out/log.txt"
-            python3 bench/ppo_race.py --run "/tmp/run_ppo_seed${s}_f$i" --log "$out/ppo_seed${s}_f$i.txt" \
-              --brax "$out/brax_ppo_seed${s}_b$j.json" 2>&1 | tee -a "$out/log.txt"
-          done
-        done
-      done ;;
+      # The race under several XLA settings (FLAG_SETS, BRAX_SETS), seeds 3 0 by default, 6 epochs.
+      race "${SEEDS:-3 0}" ${RACE_EPOCHS:-6} ${PPO_S:-80} ${BRAX_S:-110} ;;
     ppo_lr)
       # PPO's learning rate at the gpu preset's batch: LRS (default 3e-4 1e-4 5e-5) and the gaussian
       # head at 1e-4, 4 seeds each (vmapped), the variants as concurrent processes on one card:
@@ -174,7 +171,7 @@ PY
       # (';'-separated XLA_FLAGS, exactly: train.py gets --xla-autotune so it adds none of its own;
       # the first, empty, is XLA's defaults), through bench/compile_events.py: JAX's trace,
       # lowering and compile events per program, then train.py's own timings.
-      flag_sets ";--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_llvm_disable_expensive_passes=true;--xla_gpu_enable_command_buffer="
+      split_sets "${FLAG_SETS:-;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false;--xla_llvm_disable_expensive_passes=true;--xla_gpu_enable_command_buffer=}"
       i=0
       for f in "${sets[@]}"; do
         i=$((i + 1))
@@ -190,7 +187,7 @@ PY
     sim_flags)
       # The batched simulation (BATCHES, default 1024 4096 65536) under each of FLAG_SETS
       # (';'-separated XLA_FLAGS, exactly), one process each: what a flag does to a step's cost.
-      flag_sets ";--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
+      split_sets "${FLAG_SETS:-;--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL}"
       for i in "${!sets[@]}"; do
         echo "--- XLA_FLAGS='${sets[$i]}'" | tee -a "$out/log.txt"
         XLA_FLAGS="${sets[$i]}" timeout ${SIM_S:-60} python3 bench/sim.py --batch ${BATCHES:-1024 4096 65536} --steps 50 \

@@ -102,8 +102,10 @@ def solver_spec(text: str) -> tuple[str, int, int, float]:
     raise argparse.ArgumentTypeError(
       f"{text}: expected ITERATIONS:LS_ITERATIONS[:TOLERANCE]"
     ) from None
-  if min(iters, ls, tol) < 0 or not math.isfinite(tol):
-    raise argparse.ArgumentTypeError(f"{text}: expected non-negative numbers")
+  try:  # EnvConfig's own checks: the ranges the environment accepts
+    EnvConfig(solver_iterations=iters, ls_iterations=ls, solver_tolerance=tol)
+  except ValueError as e:
+    raise argparse.ArgumentTypeError(f"{text}: {e}") from None
   return text, iters, ls, tol
 
 
@@ -128,8 +130,9 @@ def main():
   p.add_argument("--repeats", type=int, default=1, help="timed calls per row; the fastest counts")
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
-  if args.repeats < 1:
-    p.error(f"--repeats must be >= 1, got {args.repeats}")
+  for name in ("batch", "steps", "repeats"):
+    if getattr(args, name) < 1:
+      p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
   rows, reference = [], {}
   for spec, iters, ls, tol in args.solver:
     for mode in args.modes:

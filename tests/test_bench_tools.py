@@ -1,4 +1,5 @@
-"""The benchmark scripts' own arithmetic: the profile's attribution and the PPO race table.
+"""The benchmark scripts' own arithmetic: the profile's attribution, the PPO race table and
+state_cost's solver specs.
 
 ``bench/profile_epoch.py`` is checked on a real trace of a small compiled program whose scopes
 are known; ``bench/ppo_race.py`` on logs with hand-computed figures.
@@ -152,3 +153,23 @@ def test_race_clocks_from_process_start_and_without_compiling(tmp_path):
   log.write_text("compiled in 3.5 s\n")
   with pytest.raises(SystemExit, match="start-up"):
     race.ours(tmp_path, 0.95, log)
+
+
+def test_state_cost_solver_specs():
+  """``ITER:LS[:TOL]`` parses with EnvConfig's default tolerance; what EnvConfig refuses, or a
+  malformed spec, is argparse's one-line error naming the spec."""
+  import argparse
+
+  from regrasp_mjx.config import EnvConfig
+
+  sc = _load("state_cost")
+  assert sc.solver_spec("10:5:1e-6") == ("10:5:1e-6", 10, 5, 1e-6)
+  assert sc.solver_spec("7:3") == ("7:3", 7, 3, EnvConfig.solver_tolerance)
+  for bad, msg in [
+    ("10", "expected ITERATIONS:LS_ITERATIONS"),
+    ("a:1", "expected ITERATIONS:LS_ITERATIONS"),
+    ("10:-2", "ls_iterations must be >= 0"),
+    ("10:10:nan", "solver_tolerance must be a finite number"),
+  ]:
+    with pytest.raises(argparse.ArgumentTypeError, match=f"^{re.escape(bad)}: {msg}"):
+      sc.solver_spec(bad)
