@@ -126,6 +126,17 @@ Problem = tuple[Reason, str] | None
 """A validation result: None, or the reason and a message naming the field and its value."""
 
 
+def _target_and_grip_problem(wrist_target_rad: float, grip: float) -> Problem:
+  """The checks of a wrist target and a grip command, shared by ``Command`` and ``Glove``."""
+  if not _finite(wrist_target_rad, grip):
+    return Reason.NON_FINITE, f"wrist_target_rad={wrist_target_rad}, grip={grip}"
+  if not _in(wrist_target_rad, -WRIST_LIMIT_RAD, WRIST_LIMIT_RAD):
+    return Reason.OUT_OF_RANGE, f"wrist_target_rad={wrist_target_rad} not in ±{WRIST_LIMIT_RAD}"
+  if not _in(grip, 0.0, 1.0):
+    return Reason.OUT_OF_RANGE, f"grip={grip} not in [0, 1]"
+  return None
+
+
 @dataclass(frozen=True)
 class Command:
   """Controller -> robot, every control tick: where the wrist should go and the grip."""
@@ -142,13 +153,7 @@ class Command:
   """Latched stop request (flag bit ``CommandFlag.STOP``)."""
 
   def problem(self) -> Problem:
-    if not _finite(self.wrist_target_rad, self.grip):
-      return Reason.NON_FINITE, f"wrist_target_rad={self.wrist_target_rad}, grip={self.grip}"
-    if not _in(self.wrist_target_rad, -WRIST_LIMIT_RAD, WRIST_LIMIT_RAD):
-      return Reason.OUT_OF_RANGE, f"wrist_target_rad={self.wrist_target_rad} not in ±0.88"
-    if not _in(self.grip, 0.0, 1.0):
-      return Reason.OUT_OF_RANGE, f"grip={self.grip} not in [0, 1]"
-    return None
+    return _target_and_grip_problem(self.wrist_target_rad, self.grip)
 
   def _pack(self) -> tuple[int, tuple]:
     return (CommandFlag.STOP if self.stop else 0), (self.wrist_target_rad, self.grip)
@@ -210,13 +215,7 @@ class Glove:
   """0 open, 1 closed."""
 
   def problem(self) -> Problem:
-    if not _finite(self.wrist_target_rad, self.grip):
-      return Reason.NON_FINITE, f"wrist_target_rad={self.wrist_target_rad}, grip={self.grip}"
-    if not _in(self.wrist_target_rad, -WRIST_LIMIT_RAD, WRIST_LIMIT_RAD):
-      return Reason.OUT_OF_RANGE, f"wrist_target_rad={self.wrist_target_rad} not in ±0.88"
-    if not _in(self.grip, 0.0, 1.0):
-      return Reason.OUT_OF_RANGE, f"grip={self.grip} not in [0, 1]"
-    return None
+    return _target_and_grip_problem(self.wrist_target_rad, self.grip)
 
   def _pack(self) -> tuple[int, tuple]:
     return 0, (self.wrist_target_rad, self.grip)
