@@ -213,8 +213,10 @@ def main(argv=None) -> int:
   import jax
 
   cmdline.use_compilation_cache(args.cache)
+  cmdline.start_backend()  # the CUDA context starts while the imports below run
   from regrasp_mjx import evaluation as ev
 
+  cmdline.wait_backend()
   try:
     policies = ev.load_policies(args.policies)
     evaluator = ev.Evaluator(program_dir=ev.program_store(args.cache), max_batch=args.max_batch)

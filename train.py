@@ -126,6 +126,7 @@ def main(argv=None) -> int:
   import jax
 
   cmdline.use_compilation_cache(args.cache)
+  cmdline.start_backend()  # the CUDA context starts while the imports below run
   from regrasp_mjx import run
 
   try:

@@ -3,7 +3,7 @@
 argparse's own errors (an unknown flag, an invalid choice, a missing argument) print a usage
 block first, which for ``train.py`` runs to a hundred lines; ``Parser`` prints only the error
 line, as the commands do for the errors they find themselves. Standard library only, so the
-deployment package uses it too. ``preload``, ``use_compilation_cache`` and
+deployment package uses it too. ``preload``, ``start_backend``/``wait_backend``, ``use_compilation_cache`` and
 ``fast_gpu_compile`` are the commands' other start-up helpers; ``compile_clock`` is the
 benchmarks' count of JAX's compiling.
 """
@@ -119,6 +119,47 @@ def compile_clock(on_event=None) -> dict:
 
   jax.monitoring.register_event_duration_secs_listener(listener)
   return clock
+
+
+_BACKEND_START: dict = {}
+"""``start_backend``'s thread and, once it has failed, its error (one per process)."""
+
+
+def start_backend() -> None:
+  """Starts jax's backends (``jax.devices()``) in a background thread; ``wait_backend`` joins it.
+
+  On a GPU the start is the CUDA context's: 2.0 s of train.py's set-up on the H100, which came
+  after 4.3 s of imports (MJX, Brax, flax, optax). XLA creates its client outside the GIL, so
+  the commands call this right after ``import jax`` (``XLA_FLAGS`` and the cache already set)
+  and import the rest meanwhile. A failed start is kept for ``wait_backend`` to raise: jax
+  keeps the backends that started before a failing one, so a second ``jax.devices()`` could
+  return those without the error.
+  """
+  import jax
+
+  def work():
+    try:
+      jax.devices()
+    except BaseException as e:  # noqa: BLE001 - raised again by wait_backend
+      _BACKEND_START["error"] = e
+
+  thread = threading.Thread(target=work, name="regrasp_mjx-backend", daemon=True)
+  _BACKEND_START["thread"] = thread
+  thread.start()
+
+
+def wait_backend() -> list:
+  """Waits for ``start_backend``'s thread if one runs, raises its error if it failed, and
+  returns ``jax.devices()`` (which starts the backends here when no thread did)."""
+  import jax
+
+  thread = _BACKEND_START.pop("thread", None)
+  if thread is not None:
+    thread.join()
+    error = _BACKEND_START.pop("error", None)
+    if error is not None:
+      raise error
+  return jax.devices()
 
 
 def preload(*modules: str) -> threading.Thread:

@@ -84,7 +84,9 @@ class RunResult:
   """Seconds from the call to the start of compiling: the backend's start, the model's build
   and transfer, the state's trace and the run folder (and a checkpoint's load on resume)."""
   backend_s: float = 0.0
-  """The part of ``setup_s`` that started jax's backend (on a GPU: the CUDA context)."""
+  """The part of ``setup_s`` spent starting jax's backend (on a GPU: the CUDA context), or
+  waiting for it: train.py starts it during its imports (``cmdline.start_backend``), so this is
+  what they did not hide."""
 
 
 def compile_fns(trainer: training.Trainer, state, meanwhile=None):
@@ -226,7 +228,7 @@ def train(
   """Trains ``cfg`` into ``out_dir`` (resuming its newest valid checkpoint when ``resume``)."""
   wall0 = time.perf_counter()
   preload = cmdline.preload("tensorboardX", "matplotlib.pyplot", "tqdm")
-  jax.devices()  # starts the backend here, timed apart from the rest of the set-up
+  cmdline.wait_backend()  # the backend's start (or what train.py's imports left of it), timed apart
   backend_s = time.perf_counter() - wall0
   run_dir = pathlib.Path(out_dir)
   ckpt_dir = run_dir / "checkpoints"

@@ -221,6 +221,35 @@ def test_fast_compile_flags_are_known_to_this_xla():
   assert r.returncode == 0 and r.stdout.strip() == "3", r.stderr[-500:]
 
 
+def test_wait_backend_returns_the_devices_or_raises_the_threads_error():
+  # cmdline.start_backend starts jax's backends in a thread while the commands import;
+  # wait_backend must hand back a failed start's error, not the backends jax kept before it.
+  code = (
+    "import jax\n"
+    "from regrasp_mjx import cmdline\n"
+    "cmdline.start_backend()\n"
+    "cmdline._BACKEND_START['thread'].join()\n"
+    "kept = cmdline._BACKEND_START.get('error')\n"
+    "try:\n"
+    "  print('devices', cmdline.wait_backend())\n"
+    "except RuntimeError as e:\n"
+    "  print('raised the kept error' if e is kept else 'raised another', str(e).split()[4])\n"
+    "print('thread left', cmdline._BACKEND_START)\n"
+  )
+
+  def run(platforms):
+    env = {**os.environ, "JAX_PLATFORMS": platforms}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-800:]
+    return r.stdout.splitlines()
+
+  with ThreadPoolExecutor(2) as pool:
+    good, bad = pool.map(run, ["cpu", "nonexistent_platform"])
+  assert good[0].startswith("devices [CpuDevice(id=0)"), good
+  assert bad[0].startswith("raised the kept error") and "nonexistent_platform" in bad[0], bad
+  assert good[1] == bad[1] == "thread left {}"
+
+
 def test_help_gives_each_presets_value():
   """A flag's help ends with what each preset sets it to (per algorithm where that differs),
   read from the presets themselves, and argparse's "(default: None)" of an unset flag is gone."""
