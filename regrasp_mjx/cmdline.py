@@ -2,8 +2,9 @@
 
 argparse's own errors (an unknown flag, an invalid choice, a missing argument) print a usage
 block first, which for ``train.py`` runs to a hundred lines; ``Parser`` prints only the error
-line, as the commands do for the errors they find themselves. Standard library only, so the
-deployment package uses it too. ``preload``, ``start_backend``/``wait_backend``, ``use_compilation_cache`` and
+line, as the commands do for the errors they find themselves. Standard library only (jax is
+imported inside the functions that need it), so the deployment package uses it too.
+``preload``, ``start_backend``/``wait_backend``, ``use_compilation_cache`` and
 ``fast_gpu_compile`` are the commands' other start-up helpers; ``compile_clock`` is the
 benchmarks' count of JAX's compiling.
 """
