@@ -208,12 +208,9 @@ def main(argv=None) -> int:
 
   if not args.no_plots:
     cmdline.preload("matplotlib.pyplot")  # while the programs load and run
-  if not args.xla_autotune:
-    cmdline.fast_gpu_compile()
+  cmdline.start_jax(args.cache, args.xla_autotune)  # the CUDA context starts during the imports
   import jax
 
-  cmdline.use_compilation_cache(args.cache)
-  cmdline.start_backend()  # the CUDA context starts while the imports below run
   from regrasp_mjx import evaluation as ev
 
   cmdline.wait_backend()

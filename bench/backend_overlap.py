@@ -3,8 +3,9 @@
 On a GPU the backend's start (``jax.devices()``: the CUDA context) took 2.0 s of train.py's
 set-up on the H100, after 4.3 s of imports. XLA's client creation releases the GIL, so a thread
 could start it while the main thread imports MJX, Brax, flax and optax. This runs, in fresh
-processes, alternately: the two in sequence (``import jax; jax.devices(); import
-regrasp_mjx.run``) and the backend in a thread during the imports, and prints each one's times.
+processes, alternately: the two in sequence (``import jax``, the backend's start, ``import
+regrasp_mjx.run``) and as train.py runs them (``cmdline.start_backend`` before the imports,
+``cmdline.wait_backend`` after them), and prints each one's times.
 
   python bench/backend_overlap.py --repeats 3
 """
@@ -17,27 +18,21 @@ import subprocess
 import sys
 
 CHILD = r"""
-import threading, time, sys
+import sys, time
 t0 = time.perf_counter()
 import jax
+from regrasp_mjx import cmdline
 t1 = time.perf_counter()
-mode = sys.argv[1]
-done = {}
-def start():
-  jax.devices()
-  done["t"] = time.perf_counter()
-if mode == "thread":
-  th = threading.Thread(target=start)
-  th.start()
+if sys.argv[1] == "thread":
+  cmdline.start_backend()  # as train.py does
 else:
-  start()
+  cmdline.wait_backend()  # no thread: jax.devices() starts the backend here
 t2 = time.perf_counter()
 from regrasp_mjx import run  # noqa: F401
 t3 = time.perf_counter()
-if mode == "thread":
-  th.join()
+cmdline.wait_backend()  # as run.train does
 t4 = time.perf_counter()
-print("RESULT", mode, t1 - t0, done["t"] - t1, t3 - t2, t4 - t3, t4 - t0, jax.devices()[0].device_kind)
+print("RESULT", sys.argv[1], t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0, jax.devices()[0].device_kind)
 """
 
 
@@ -76,8 +71,8 @@ def main(argv=None) -> int:
         f"{m:>8} {row['import_jax_s']:10.2f} {row['backend_s']:8.2f} {row['imports_s']:8.2f} "
         f"{row['wait_s']:6.2f} {row['total_s']:6.2f}  {kind}"
       )
-  print("(backend: jax.devices() from its call to its return; imports: regrasp_mjx.run; wait:")
-  print(" the join after them; the first pair warms the file cache)")
+  print("(backend: serial, the backend's start; thread, starting the thread; imports:")
+  print(" regrasp_mjx.run; wait: wait_backend after them; the first pair warms the file cache)")
   if args.out:
     with open(args.out, "w") as f:
       json.dump(rows, f, indent=2)

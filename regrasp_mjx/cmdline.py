@@ -4,8 +4,8 @@ argparse's own errors (an unknown flag, an invalid choice, a missing argument) p
 block first, which for ``train.py`` runs to a hundred lines; ``Parser`` prints only the error
 line, as the commands do for the errors they find themselves. Standard library only (jax is
 imported inside the functions that need it), so the deployment package uses it too.
-``preload``, ``start_backend``/``wait_backend``, ``use_compilation_cache`` and
-``fast_gpu_compile`` are the commands' other start-up helpers; ``compile_clock`` is the
+``preload``, ``start_jax`` (``fast_gpu_compile``, ``use_compilation_cache``, ``start_backend``)
+and ``wait_backend`` are the commands' other start-up helpers; ``compile_clock`` is the
 benchmarks' count of JAX's compiling.
 """
 
@@ -130,9 +130,9 @@ def start_backend() -> None:
   """Starts jax's backends (``jax.devices()``) in a background thread; ``wait_backend`` joins it.
 
   On a GPU the start is the CUDA context's: 2.0 s of train.py's set-up on the H100, which came
-  after 4.3 s of imports (MJX, Brax, flax, optax). XLA creates its client outside the GIL, so
-  the commands call this right after ``import jax`` (``XLA_FLAGS`` and the cache already set)
-  and import the rest meanwhile. A failed start is kept for ``wait_backend`` to raise: jax
+  after 4.3 s of imports (MJX, Brax, flax, optax). jaxlib creates XLA's client outside the GIL
+  (``get_c_api_client``), so ``start_jax`` calls this once ``XLA_FLAGS`` and the cache are set,
+  and the command imports the rest meanwhile. A failed start is kept for ``wait_backend`` to raise: jax
   keeps the backends that started before a failing one, so a second ``jax.devices()`` could
   return those without the error.
   """
@@ -147,6 +147,16 @@ def start_backend() -> None:
   thread = threading.Thread(target=work, name="regrasp_mjx-backend", daemon=True)
   _BACKEND_START["thread"] = thread
   thread.start()
+
+
+def start_jax(cache: pathlib.Path, xla_autotune: bool = False) -> None:
+  """A command's jax start, in the order it needs: ``XLA_FLAGS`` (``fast_gpu_compile``, unless
+  ``xla_autotune``) before the backend that reads them, the compilation cache at ``cache``, then
+  the backend's start in a thread (``start_backend``) while the command imports the rest."""
+  if not xla_autotune:
+    fast_gpu_compile()
+  use_compilation_cache(cache)
+  start_backend()
 
 
 def wait_backend() -> list:

@@ -85,7 +85,7 @@ class RunResult:
   and transfer, the state's trace and the run folder (and a checkpoint's load on resume)."""
   backend_s: float = 0.0
   """The part of ``setup_s`` spent starting jax's backend (on a GPU: the CUDA context), or
-  waiting for it: train.py starts it during its imports (``cmdline.start_backend``), so this is
+  waiting for it: train.py starts it during its imports (``cmdline.start_jax``), so this is
   what they did not hide."""
 
 
