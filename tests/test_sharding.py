@@ -3,11 +3,15 @@
 Each run is a subprocess because the device count is fixed when jax starts
 (XLA_FLAGS=--xla_force_host_platform_device_count=4). Same config, same seed, same total batch:
 metrics agree within float tolerance (the batch means are reduced across devices in another
-order).
+order). The configuration is test_training's two-seed GAIL run (``configs.tiny``), and the
+one-device process runs under the suite's own XLA_FLAGS and cache, so its programs are the ones
+that test compiles: one compilation for both (the cold suite spent 105 s here with a
+configuration of its own).
 """
 
 import json
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -16,27 +20,29 @@ from conftest import CACHE
 
 SCRIPT = """
 import json, pathlib, sys, jax
+sys.path.insert(0, sys.argv[3])  # tests/: configs.tiny
+from configs import tiny
 from regrasp_mjx import cmdline, run
-# The suite's persistent cache (conftest.CACHE): the two processes' programs are compiled once
-# per machine, not at every run of the suite (164 s of a warm 9-minute suite without it).
-cmdline.use_compilation_cache(pathlib.Path(sys.argv[2]))
-from regrasp_mjx.config import EnvConfig, PPOConfig, TrainConfig
-cfg = TrainConfig.cpu(algo="gail", env=EnvConfig(episode_steps=60), num_envs=16, unroll_length=8,
-                      updates_per_epoch=4, epochs=1, eval_envs=8,
-                      ppo=PPOConfig(num_minibatches=2, update_epochs=1))
+cmdline.use_compilation_cache(pathlib.Path(sys.argv[2]))  # conftest.CACHE
+cfg = tiny("gail", seeds=2, epochs=1)
 res = run.train(cfg, sys.argv[1], progress=False, log=lambda *_: None)
 import csv
 rows = list(csv.DictReader(open(sys.argv[1] + "/metrics.csv")))
-print(json.dumps({"devices": len(jax.devices()), "row": rows[-1]}))
+print(json.dumps({"devices": len(jax.devices()), "rows": rows}))
 """
 
 
 def _start(tmp_path, n_devices):
+  # conftest set the suite's XLA_FLAGS (cmdline.fast_gpu_compile); JAX's cache keys hash them.
   env = dict(os.environ, JAX_PLATFORMS="cpu")
-  env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={n_devices}"
+  if n_devices > 1:
+    env["XLA_FLAGS"] = (
+      f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n_devices}"
+    )
   out = tmp_path / f"run{n_devices}"
+  tests = pathlib.Path(__file__).parent
   return subprocess.Popen(
-    [sys.executable, "-c", SCRIPT, str(out), str(CACHE)],
+    [sys.executable, "-c", SCRIPT, str(out), str(CACHE), str(tests)],
     stdout=subprocess.PIPE,
     stderr=subprocess.PIPE,
     text=True,
@@ -55,7 +61,12 @@ def test_four_devices_match_one(tmp_path):
   procs = [_start(tmp_path, 1), _start(tmp_path, 4)]
   one, four = (_result(p) for p in procs)
   assert one["devices"] == 1 and four["devices"] == 4
-  for k in ("env_steps", "episodes", "train/success_rate", "eval/success"):
-    assert float(one["row"][k]) == pytest.approx(float(four["row"][k]), abs=1e-6), k
-  for k in ("disc/d_policy", "ppo/loss", "reward/env"):
-    assert float(one["row"][k]) == pytest.approx(float(four["row"][k]), rel=1e-3, abs=1e-4), k
+  assert len(one["rows"]) == len(four["rows"]) == 4  # seeds 0 and 1, epochs 0 and 1
+  for a, b in zip(one["rows"], four["rows"], strict=True):
+    assert (a["seed"], a["epoch"]) == (b["seed"], b["epoch"])
+    for k in ("env_steps", "episodes", "train/success_rate", "eval/success"):
+      if a[k] or b[k]:
+        assert float(a[k]) == pytest.approx(float(b[k]), abs=1e-6), (a["seed"], a["epoch"], k)
+    for k in ("disc/d_policy", "ppo/loss", "reward/env"):
+      if a[k] or b[k]:
+        assert float(a[k]) == pytest.approx(float(b[k]), rel=1e-3, abs=1e-4), (a["seed"], k)

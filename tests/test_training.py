@@ -14,24 +14,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from configs import tiny
 
 from regrasp_mjx import checkpoint, run, training
-from regrasp_mjx.config import EnvConfig, NetConfig, PPOConfig, TrainConfig
-
-
-def tiny(algo, **kw):
-  base = dict(
-    algo=algo,
-    env=EnvConfig(episode_steps=100),
-    num_envs=32,
-    unroll_length=8,
-    updates_per_epoch=16,
-    checkpoint_every_s=0.0,
-    epochs=2,
-    eval_envs=20,
-    ppo=PPOConfig(num_minibatches=2, update_epochs=2),
-  )
-  return TrainConfig.cpu(**{**base, **kw})
+from regrasp_mjx.config import NetConfig, TrainConfig
 
 
 def _rows(path):
