@@ -95,7 +95,8 @@ def parse(argv=None) -> argparse.Namespace:
     "--xla-autotune",
     action="store_true",
     help="let XLA autotune GPU kernels and fuse GEMMs with Triton (its own default): compiles "
-    "longer, may run a few percent faster; off, XLA_FLAGS gets cmdline.FAST_COMPILE_FLAGS",
+    "longer, may run a few percent faster; off, XLA_FLAGS gets cmdline.FAST_COMPILE_FLAGS (and "
+    "always cmdline.CPU_FLAGS)",
   )
   return p.parse_args(argv)
 

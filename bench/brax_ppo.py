@@ -54,10 +54,13 @@ def main():
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
+  from regrasp_mjx import cmdline
+
+  cmdline.xla_flags(gpu_compile=False)  # CPU_FLAGS as train.py sets them; XLA's GPU defaults
 
   import jax
 
-  from regrasp_mjx import brax_adapter, cmdline, io
+  from regrasp_mjx import brax_adapter, io
   from regrasp_mjx.config import EnvConfig
 
   brax_adapter.install_device_put_replicated()

@@ -147,6 +147,9 @@ def main():
   p.add_argument("--epochs", type=int, default=3, help="epochs traced (after one warm-up)")
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
+  from regrasp_mjx import cmdline
+
+  cmdline.xla_flags(gpu_compile=False)  # CPU_FLAGS as train.py sets them; XLA's GPU defaults
 
   from jax.profiler import ProfileData
 

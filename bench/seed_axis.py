@@ -38,6 +38,9 @@ def main():
   )
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
+  from regrasp_mjx import cmdline
+
+  cmdline.xla_flags(gpu_compile=False)  # CPU_FLAGS as train.py sets them; XLA's GPU defaults
   if args.repeats < 1:
     p.error(f"--repeats must be >= 1, got {args.repeats}")
 

@@ -107,6 +107,9 @@ def main():
   )
   p.add_argument("--out", type=pathlib.Path, default=None, help="JSON output path")
   args = p.parse_args()
+  from regrasp_mjx import cmdline
+
+  cmdline.xla_flags(gpu_compile=False)  # CPU_FLAGS as train.py sets them; XLA's GPU defaults
   device = jax.devices()[0]
   rows = []
   jobs = [

@@ -130,6 +130,9 @@ def main():
   p.add_argument("--repeats", type=int, default=1, help="timed calls per row; the fastest counts")
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
+  from regrasp_mjx import cmdline
+
+  cmdline.xla_flags(gpu_compile=False)  # CPU_FLAGS as train.py sets them; XLA's GPU defaults
   for name in ("batch", "steps", "repeats"):
     if getattr(args, name) < 1:
       p.error(f"--{name} must be >= 1, got {getattr(args, name)}")

@@ -80,6 +80,7 @@ def main() -> None:
   )
   p.add_argument("--out", type=pathlib.Path, default=None, help="JSON output path")
   args = p.parse_args()
+  cmdline.xla_flags()  # eval.py's XLA_FLAGS: its programs, its cache keys
 
   grid = ev.Grid(
     objects=tuple(args.objects),

@@ -4,7 +4,7 @@ argparse's own errors (an unknown flag, an invalid choice, a missing argument) p
 block first, which for ``train.py`` runs to a hundred lines; ``Parser`` prints only the error
 line, as the commands do for the errors they find themselves. Standard library only (jax is
 imported inside the functions that need it), so the deployment package uses it too.
-``preload``, ``start_jax`` (``fast_gpu_compile``, ``use_compilation_cache``, ``start_backend``)
+``preload``, ``start_jax`` (``xla_flags``, ``use_compilation_cache``, ``start_backend``)
 and ``wait_backend`` are the commands' other start-up helpers; ``compile_clock`` is the
 benchmarks' count of JAX's compiling.
 """
@@ -72,9 +72,19 @@ FAST_COMPILE_FLAGS = ("--xla_gpu_enable_triton_gemm=false", "--xla_gpu_autotune_
 fusions and no autotuning of kernels (H200: 23-27 s -> 16-23 s; BENCHMARKS.md). The CPU
 ignores them."""
 
+CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=-reduce",)
+"""XLA:CPU flags for the physics' run time: no YNNPACK fusions of reductions. XLA:CPU makes
+YNNPACK kernels of MJX's small per-environment reductions (the solver's ``[n, 14, 3] -> [n, 3]``
+sums), which ran 2-3x slower per call than XLA's own loops, more so under a seed axis of one;
+without them the batched simulation runs 1.5-1.7x faster from 1,024 environments and the
+evaluation sweep 1.55x faster (2-core CPU; BENCHMARKS.md "The CPU's YNNPACK reductions"). GPU
+programs ignore it. ``XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=+reduce`` keeps XLA's
+default."""
 
-def fast_gpu_compile(environ=os.environ) -> str:
-  """Adds each of ``FAST_COMPILE_FLAGS`` to ``XLA_FLAGS`` unless it already sets that flag.
+
+def xla_flags(environ=os.environ, gpu_compile: bool = True) -> str:
+  """Adds each of ``CPU_FLAGS`` and, with ``gpu_compile``, ``FAST_COMPILE_FLAGS`` to
+  ``XLA_FLAGS`` unless it already sets that flag.
 
   XLA reads ``XLA_FLAGS`` once, when jax starts its backends; JAX's compilation cache keys
   hash it at every compile. Once the backends run (``train.main`` called from a process that
@@ -86,9 +96,16 @@ def fast_gpu_compile(environ=os.environ) -> str:
     return environ.get("XLA_FLAGS", "")
   flags = environ.get("XLA_FLAGS", "").split()
   given = {f.split("=", 1)[0] for f in flags}
-  flags += [f for f in FAST_COMPILE_FLAGS if f.split("=", 1)[0] not in given]
+  wanted = CPU_FLAGS + (FAST_COMPILE_FLAGS if gpu_compile else ())
+  flags += [f for f in wanted if f.split("=", 1)[0] not in given]
   environ["XLA_FLAGS"] = " ".join(flags)
   return environ["XLA_FLAGS"]
+
+
+def cpu_flags_set(environ=os.environ) -> bool:
+  """Whether ``XLA_FLAGS`` holds each of ``CPU_FLAGS`` as given there (``xla_flags`` adds
+  them): ``training.over_seeds`` picks its CPU form by it."""
+  return set(CPU_FLAGS) <= set(environ.get("XLA_FLAGS", "").split())
 
 
 COMPILE_EVENTS = (
@@ -150,11 +167,11 @@ def start_backend() -> None:
 
 
 def start_jax(cache: pathlib.Path, xla_autotune: bool = False) -> None:
-  """A command's jax start, in the order it needs: ``XLA_FLAGS`` (``fast_gpu_compile``, unless
-  ``xla_autotune``) before the backend that reads them, the compilation cache at ``cache``, then
-  the backend's start in a thread (``start_backend``) while the command imports the rest."""
-  if not xla_autotune:
-    fast_gpu_compile()
+  """A command's jax start, in the order it needs: ``XLA_FLAGS`` (``xla_flags``, with
+  ``FAST_COMPILE_FLAGS`` unless ``xla_autotune``) before the backend that reads them, the
+  compilation cache at ``cache``, then the backend's start in a thread (``start_backend``) while
+  the command imports the rest."""
+  xla_flags(gpu_compile=not xla_autotune)
   use_compilation_cache(cache)
   start_backend()
 

@@ -24,8 +24,8 @@ from brax.envs.base import State
 from brax.training.acme import running_statistics
 from flax import struct
 
+from regrasp_mjx import cmdline, losses
 from regrasp_mjx import demos as demos_lib
-from regrasp_mjx import losses
 from regrasp_mjx import networks as nets_lib
 from regrasp_mjx.config import TrainConfig
 from regrasp_mjx.env import RegraspEnv
@@ -410,16 +410,19 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
 def over_seeds(fn: Callable, seeds: int, batch: int | None = None) -> Callable:
   """``fn`` over a leading seed axis of every argument and result, in the form that ran fastest.
 
-  Several seeds: ``jax.vmap``. One seed: the axis is indexed away and put back, the same
-  computation without vmap's batching pass, which for the physics' nested while loops costs more
-  than tracing them (2-core CPU, gpu preset's PPO: tracing the evaluation 6.7 -> 2.4 s). The
-  compiled programs differ in speed too: on the 2-core CPU, physics over ``batch`` environments
-  ran 1.8-2.5x faster indexed from 128 environments on, and 1.25x faster under vmap at 64, so a
-  one-seed program of 64 or fewer environments on the CPU stays under vmap (BENCHMARKS.md
-  "Compiling: the seed axis"). ``batch`` None: indexed (programs without a batch of physics).
+  Several seeds: ``jax.vmap``. One seed on a GPU: the axis is indexed away and put back, the
+  same computation without vmap's batching pass, which for the physics' nested while loops
+  costs more than tracing them (2-core CPU, gpu preset's PPO: tracing the evaluation 6.7 ->
+  2.4 s); the two compiled forms run within 1.6% of each other on the H100. On the CPU the
+  compiled forms differ: under ``cmdline.CPU_FLAGS`` (which train.py, eval.py and the tests set)
+  the vmapped physics ran 1.3-1.5x faster than the indexed one at 64-1,024 environments, so one
+  seed's physics stays under vmap there; under XLA's default YNNPACK reductions the vmapped
+  one ran 1.8-2.5x slower from 128 environments on, so without the flags only programs of 64
+  or fewer environments stay under vmap (BENCHMARKS.md "Compiling: the seed axis" and "The
+  CPU's YNNPACK reductions"). ``batch`` None: indexed (programs without a batch of physics).
   """
-  small_cpu = batch is not None and batch <= 64 and jax.default_backend() == "cpu"
-  if seeds > 1 or small_cpu:
+  cpu = batch is not None and jax.default_backend() == "cpu"
+  if seeds > 1 or (cpu and (batch <= 64 or cmdline.cpu_flags_set())):
     return jax.vmap(fn)
 
   def one(*args):

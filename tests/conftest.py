@@ -13,7 +13,7 @@ from regrasp_mjx import cmdline  # noqa: E402
 
 # train.py and eval.py add these flags to XLA_FLAGS, which JAX's cache keys hash: with the same
 # flags here their subprocesses and this process share compiled programs.
-cmdline.fast_gpu_compile()
+cmdline.xla_flags()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

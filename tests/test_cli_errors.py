@@ -183,23 +183,31 @@ def test_every_command_rejects_bad_input_in_one_line(files):
   assert not failures, f"{len(failures)} of {len(cases)} failed:\n" + "\n".join(failures)
 
 
-def test_fast_gpu_compile_keeps_the_users_flags():
+def test_xla_flags_keep_the_users_flags():
   from regrasp_mjx import cmdline
 
   env = {}
-  assert cmdline.fast_gpu_compile(env) == " ".join(cmdline.FAST_COMPILE_FLAGS)
-  # A flag the user set keeps the user's value; the other is added; nothing is repeated.
-  env = {"XLA_FLAGS": "--xla_gpu_autotune_level=4 --xla_force_host_platform_device_count=2"}
-  cmdline.fast_gpu_compile(env)
-  cmdline.fast_gpu_compile(env)
+  assert cmdline.xla_flags(env) == " ".join(cmdline.CPU_FLAGS + cmdline.FAST_COMPILE_FLAGS)
+  assert cmdline.cpu_flags_set(env)
+  env = {}
+  assert cmdline.xla_flags(env, gpu_compile=False) == " ".join(cmdline.CPU_FLAGS)
+  # A flag the user set keeps the user's value; the others are added; nothing is repeated.
+  env = {
+    "XLA_FLAGS": "--xla_gpu_autotune_level=4 --xla_cpu_experimental_ynn_fusion_type=+reduce "
+    "--xla_force_host_platform_device_count=2"
+  }
+  cmdline.xla_flags(env)
+  cmdline.xla_flags(env)
   assert env["XLA_FLAGS"].split() == [
     "--xla_gpu_autotune_level=4",
+    "--xla_cpu_experimental_ynn_fusion_type=+reduce",
     "--xla_force_host_platform_device_count=2",
     "--xla_gpu_enable_triton_gemm=false",
   ]
+  assert not cmdline.cpu_flags_set(env)
 
 
-def test_fast_gpu_compile_leaves_a_running_backend_alone(monkeypatch):
+def test_xla_flags_leave_a_running_backend_alone(monkeypatch):
   # Here jax already computed: the flags could not apply, and would only change cache keys.
   import jax
 
@@ -207,18 +215,33 @@ def test_fast_gpu_compile_leaves_a_running_backend_alone(monkeypatch):
 
   jax.numpy.zeros(1).block_until_ready()
   monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_autotune_level=4")
-  assert cmdline.fast_gpu_compile() == "--xla_gpu_autotune_level=4"
+  assert cmdline.xla_flags() == "--xla_gpu_autotune_level=4"
   assert os.environ["XLA_FLAGS"] == "--xla_gpu_autotune_level=4"
 
 
-def test_fast_compile_flags_are_known_to_this_xla():
+def test_xla_flags_are_known_to_this_xla_and_the_cpu_flag_acts():
   # XLA aborts a process whose XLA_FLAGS name a flag it does not know (a renamed one, say).
+  # The CPU flag must also still do what it is there for: the compiled program of a small
+  # per-environment reduction holds a YNNPACK fusion under XLA's defaults and none with it.
   from regrasp_mjx import cmdline
 
-  env = {**os.environ, "XLA_FLAGS": " ".join(cmdline.FAST_COMPILE_FLAGS)}
-  code = "import jax; print(jax.numpy.arange(3).sum())"
-  r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
-  assert r.returncode == 0 and r.stdout.strip() == "3", r.stderr[-500:]
+  code = (
+    "import jax, jax.numpy as jnp\n"
+    "f = jax.jit(lambda a, b: (a * b[..., None]).sum(1))\n"
+    "x = f.lower(jnp.ones((256, 14, 3)), jnp.ones((256, 14))).compile()\n"
+    "print(jnp.arange(3).sum(), x.as_text().count('__ynn_fusion'))\n"
+  )
+
+  def ynn_fusions(flags):
+    env = {**os.environ, "XLA_FLAGS": " ".join(flags), "JAX_PLATFORMS": "cpu"}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-500:]
+    total, fusions = r.stdout.split()
+    assert total == "3"
+    return int(fusions)
+
+  assert ynn_fusions(cmdline.CPU_FLAGS + cmdline.FAST_COMPILE_FLAGS) == 0
+  assert ynn_fusions(()) > 0
 
 
 def test_wait_backend_returns_the_devices_or_raises_the_threads_error():

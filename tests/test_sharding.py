@@ -33,7 +33,7 @@ print(json.dumps({"devices": len(jax.devices()), "rows": rows}))
 
 
 def _start(tmp_path, n_devices):
-  # conftest set the suite's XLA_FLAGS (cmdline.fast_gpu_compile); JAX's cache keys hash them.
+  # conftest set the suite's XLA_FLAGS (cmdline.xla_flags); JAX's cache keys hash them.
   env = dict(os.environ, JAX_PLATFORMS="cpu")
   if n_devices > 1:
     env["XLA_FLAGS"] = (

@@ -226,17 +226,21 @@ def test_over_seeds_indexes_one_seed_and_maps_several():
   assert training.over_seeds(f, 1).__name__ == "f"  # the programs keep their names in logs
 
 
-def test_over_seeds_keeps_vmap_only_for_small_cpu_batches():
-  # The form run.train compiles the epoch and the evaluation in (BENCHMARKS.md "Compiling: the seed axis"): the
-  # indexed form squeezes the seed axis away, vmap's batches the sum over it instead.
-  def indexed(cfg):
-    jaxpr = jax.make_jaxpr(training.over_seeds(lambda x: x.sum(), cfg.seeds, cfg.num_envs))(
-      np.ones((cfg.seeds, 3))
-    )
-    return "squeeze" in str(jaxpr)
+def test_over_seeds_vmaps_cpu_physics_under_the_cpu_flags(monkeypatch):
+  # The form run.train compiles the epoch and the evaluation in (BENCHMARKS.md "Compiling: the
+  # seed axis"): the indexed form squeezes the seed axis away, vmap's batches the sum over it.
+  from regrasp_mjx import cmdline
 
-  small = TrainConfig.cpu()
-  assert small.num_envs <= 64 and small.seeds == 1
-  assert indexed(small) == (jax.default_backend() != "cpu")  # vmap for small CPU batches only
-  assert indexed(dataclasses.replace(small, num_envs=128))
-  assert not indexed(dataclasses.replace(small, num_envs=128, seeds=2))
+  def indexed(seeds, batch):
+    fn = training.over_seeds(lambda x: x.sum(), seeds, batch)
+    return "squeeze" in str(jax.make_jaxpr(fn)(np.ones((seeds, 3))))
+
+  assert jax.default_backend() == "cpu" and cmdline.cpu_flags_set()  # conftest's XLA_FLAGS
+  small = TrainConfig.cpu().num_envs
+  assert small <= 64 and TrainConfig.cpu().seeds == 1
+  assert not indexed(1, small) and not indexed(1, 1024)
+  assert indexed(1, None)  # no batch of physics: indexed
+  # Under XLA's default YNNPACK reductions (flags not set) only small CPU batches keep vmap.
+  monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_experimental_ynn_fusion_type=+reduce")
+  assert not indexed(1, small) and indexed(1, 128)
+  assert not indexed(2, 128)
