@@ -75,11 +75,11 @@ ignores them."""
 CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=-reduce",)
 """XLA:CPU flags for the physics' run time: no YNNPACK fusions of reductions. XLA:CPU makes
 YNNPACK kernels of MJX's small per-environment reductions (the solver's ``[n, 14, 3] -> [n, 3]``
-sums), which ran 2-3x slower per call than XLA's own loops, more so under a seed axis of one;
-without them the batched simulation runs 1.5-1.7x faster from 1,024 environments and the
-evaluation sweep 1.55x faster (2-core CPU; BENCHMARKS.md "The CPU's YNNPACK reductions"). GPU
-programs ignore it. ``XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=+reduce`` keeps XLA's
-default."""
+sums), slow ones, up to 2.8x slower still under a seed axis of one; without them the batched
+simulation ran 1.5-1.7x faster at 1,024 environments, the eval sweep 1.55x and the vmapped
+physics 1.3-1.5x faster than the indexed (2-core CPU; BENCHMARKS.md "The CPU's YNNPACK
+reductions"). GPU programs ignore it. ``XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=+reduce``
+keeps XLA's default."""
 
 
 def xla_flags(environ=os.environ, gpu_compile: bool = True) -> str:

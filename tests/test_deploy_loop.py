@@ -559,21 +559,13 @@ def test_teleoperated_demonstrations_validate_and_replay(teleop_recording):
 def test_teleoperated_demonstrations_train_bc(teleop_recording, tmp_path):
   """One BC epoch on the recording (about 20 s, mostly compiling), then the deploy runtime
   loads the exported policy: glove -> demonstrations -> policy -> robot CPU."""
-  from regrasp_mjx import run as train_run
-  from regrasp_mjx.config import PPOConfig, TrainConfig
+  from configs import tiny
 
-  cfg = TrainConfig.cpu(
-    algo="bc",
-    env=EnvConfig(episode_steps=100),
-    num_envs=32,
-    unroll_length=8,
-    updates_per_epoch=16,
-    checkpoint_every_s=0.0,
-    epochs=1,
-    eval_envs=20,
-    ppo=PPOConfig(num_minibatches=2, update_epochs=2),
-    demos=str(teleop_recording["path"]),
-  )
+  from regrasp_mjx import run as train_run
+
+  # test_training's BC configuration; the demonstrations are constants of the program, so it
+  # compiles apart from test_bc_learns_from_demos.
+  cfg = tiny("bc", epochs=1, demos=str(teleop_recording["path"]))
   train_run.train(cfg, tmp_path, progress=False, log=lambda *_: None)
   with open(tmp_path / "metrics.csv") as f:
     rows = list(csv.DictReader(f))
