@@ -75,9 +75,9 @@ ignores them."""
 CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=-reduce",)
 """XLA:CPU flags for the physics' run time: no YNNPACK fusions of reductions. XLA:CPU makes
 YNNPACK kernels of MJX's small per-environment reductions (the solver's ``[n, 14, 3] -> [n, 3]``
-sums), slow ones, up to 2.8x slower still under a seed axis of one; without them the batched
+sums), up to 2.8x slower per call under a seed axis of one than without; without them the batched
 simulation ran 1.5-1.7x faster at 1,024 environments, the eval sweep 1.55x and the vmapped
-physics 1.3-1.5x faster than the indexed (2-core CPU; BENCHMARKS.md "The CPU's YNNPACK
+physics 1.16-1.48x faster than the indexed (2-core CPU; BENCHMARKS.md "The CPU's YNNPACK
 reductions"). GPU programs ignore it. ``XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=+reduce``
 keeps XLA's default."""
 

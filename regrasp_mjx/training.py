@@ -413,13 +413,14 @@ def over_seeds(fn: Callable, seeds: int, batch: int | None = None) -> Callable:
   Several seeds: ``jax.vmap``. One seed on a GPU: the axis is indexed away and put back, the
   same computation without vmap's batching pass, which for the physics' nested while loops
   costs more than tracing them (2-core CPU, gpu preset's PPO: tracing the evaluation 6.7 ->
-  2.4 s); the two compiled forms run within 1.6% of each other on the H100. On the CPU the
-  compiled forms differ: under ``cmdline.CPU_FLAGS`` (which train.py, eval.py and the tests set)
-  the vmapped physics ran 1.3-1.5x faster than the indexed one at 64-1,024 environments, so one
-  seed's physics stays under vmap there; under XLA's default YNNPACK reductions the vmapped
-  one ran 1.8-2.5x slower from 128 environments on, so without the flags only programs of 64
-  or fewer environments stay under vmap (BENCHMARKS.md "Compiling: the seed axis" and "The
-  CPU's YNNPACK reductions"). ``batch`` None: indexed (programs without a batch of physics).
+  2.4 s); on the H100 the compiled forms run within 1.6% of each other but for the evaluation,
+  vmapped 6% faster, and the lowering is on the way to the first log. On the CPU the compiled
+  forms differ: under ``cmdline.CPU_FLAGS`` (which train.py, eval.py and the tests set) the
+  vmapped physics ran 1.16-1.48x faster than the indexed one at 64-1,024 environments, so one
+  seed's physics stays under vmap there; under XLA's default YNNPACK reductions the vmapped one
+  ran 1.8-2.5x slower from 128 environments on, so without the flags only programs of 64 or
+  fewer environments stay under vmap (BENCHMARKS.md "Compiling: the seed axis" and "The CPU's
+  YNNPACK reductions"). ``batch`` None: indexed (programs without a batch of physics).
   """
   cpu = batch is not None and jax.default_backend() == "cpu"
   if seeds > 1 or (cpu and (batch <= 64 or cmdline.cpu_flags_set())):

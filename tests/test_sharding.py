@@ -25,7 +25,7 @@ from configs import tiny
 from regrasp_mjx import cmdline, run
 cmdline.use_compilation_cache(pathlib.Path(sys.argv[2]))  # conftest.CACHE
 cfg = tiny("gail", seeds=2, epochs=1)
-res = run.train(cfg, sys.argv[1], progress=False, log=lambda *_: None)
+run.train(cfg, sys.argv[1], progress=False, log=lambda *_: None)
 import csv
 rows = list(csv.DictReader(open(sys.argv[1] + "/metrics.csv")))
 print(json.dumps({"devices": len(jax.devices()), "rows": rows}))
@@ -69,4 +69,8 @@ def test_four_devices_match_one(tmp_path):
         assert float(a[k]) == pytest.approx(float(b[k]), abs=1e-6), (a["seed"], a["epoch"], k)
     for k in ("disc/d_policy", "ppo/loss", "reward/env"):
       if a[k] or b[k]:
-        assert float(a[k]) == pytest.approx(float(b[k]), rel=1e-3, abs=1e-4), (a["seed"], k)
+        assert float(a[k]) == pytest.approx(float(b[k]), rel=1e-3, abs=1e-4), (
+          a["seed"],
+          a["epoch"],
+          k,
+        )
