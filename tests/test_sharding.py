@@ -5,8 +5,9 @@ Each run is a subprocess because the device count is fixed when jax starts
 metrics agree within float tolerance (the batch means are reduced across devices in another
 order). The configuration is test_training's two-seed GAIL run (``configs.tiny``), and the
 one-device process runs under the suite's own XLA_FLAGS and cache, so its programs are the ones
-that test compiles: one compilation for both (the cold suite spent 105 s here with a
-configuration of its own).
+that test compiles: one compilation for both (cold, 2-core CPU: 105 s here plus 68 s in that
+test's fixture with a configuration of its own, 122 s plus 24 s shared, 2026-12-17; 139 s plus
+26 s on a slower machine the next day).
 """
 
 import json
