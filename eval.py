@@ -165,6 +165,15 @@ def build(args: argparse.Namespace) -> tuple[Any, Any]:
   return grid, EnvConfig(obs_velocities=args.obs_velocities)
 
 
+def trial_outcome(result, run, p: int, k: int) -> str:
+  """Policy p's trial k as the table counts it, ``success`` or ``fail``: the settled criterion
+  with --success-after-grip, else the paper's (a grip command), as
+  ``evaluation.plot_trajectories`` captions its panels."""
+  s = run.summary
+  won = s["settled_success"][p, k] if result.grid.success_after_grip else s["grip_step"][p, k] >= 0
+  return "success" if won else "fail"
+
+
 def render_videos(result, out_dir: pathlib.Path, log=print) -> list[pathlib.Path]:
   """One video per recorded trial and policy (the trials the sweep kept the qpos of)."""
   from regrasp_mjx import evaluation as ev
@@ -177,7 +186,7 @@ def render_videos(result, out_dir: pathlib.Path, log=print) -> list[pathlib.Path
     for p, name in enumerate(run.policies):
       for r, k in enumerate(run.video_k):
         end = int(run.summary["end_step"][p, k])
-        ok = "success" if run.summary["grip_step"][p, k] >= 0 else "fail"
+        ok = trial_outcome(result, run, p, k)
         mu, mass, goal = float(run.friction[k]), float(run.mass_g[k]), float(run.goal_mm[k])
         stem = ev.safe_name(f"{name}_{run.object}_mu{mu:g}_m{mass:g}_g{goal:.0f}mm")
         path = render.render_trial(

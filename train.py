@@ -28,7 +28,9 @@ DEFAULT_CACHE = pathlib.Path.home() / ".cache" / "regrasp_mjx" / "jax"
 def parse(argv=None):
   p = cmdline.Parser(description=__doc__.split("\n")[0], formatter_class=cmdline.HelpFormatter)
   p.add_argument("--algo", choices=ALGOS, default=None, help="algorithm (default gail)")
-  p.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="hyperparameter preset")
+  p.add_argument(
+    "--preset", choices=sorted(PRESETS), default=None, help="hyperparameter preset (default: cpu)"
+  )
   p.add_argument("--object", default=None, help="object to train on (default cuboid)")
   p.add_argument(
     "--friction",
@@ -79,10 +81,26 @@ def build_config(args) -> TrainConfig:
     env_ov["friction_range"] = tuple(args.friction)
   if args.mass:
     env_ov["mass_range_g"] = tuple(args.mass)
-  cfg = PRESETS[args.preset](**({"algo": args.algo} if args.algo else {}))
-  env = dataclasses.replace(cfg.env, **env_ov) if env_ov else cfg.env
+  cfg = PRESETS[args.preset or "cpu"](**({"algo": args.algo} if args.algo else {}))
+  try:
+    env = dataclasses.replace(cfg.env, **env_ov) if env_ov else cfg.env
+  except ValueError as e:
+    raise ValueError(cli.flag_error("env", e)) from e
   ov.pop("env", None)
   return cli.apply(dataclasses.replace(cfg, env=env), ov)
+
+
+def _config_flags_given(args) -> set[str]:
+  """The flags given that would set a TrainConfig field (a run's config.json holds them)."""
+  given = {
+    f"--{sec + '.' if sec != 'top' else ''}{name.replace('_', '-')}"
+    for sec, fields in cli.overrides(args).items()
+    for name in fields
+  }
+  for name in ("algo", "preset", "object", "friction", "mass", "out"):
+    if getattr(args, name) is not None:
+      given.add(f"--{name}")
+  return given
 
 
 def _nonfinite_count(metrics_csv: pathlib.Path) -> float:
@@ -97,6 +115,12 @@ def main(argv=None) -> int:
   args = parse(argv)
   try:
     if args.resume is not None:
+      fixed = _config_flags_given(args) - {"--epochs"}
+      if fixed:
+        raise ValueError(
+          f"--resume {args.resume} continues the run's own config.json; {', '.join(sorted(fixed))} "
+          "cannot change it (only --epochs can; start a new run with --out for other settings)"
+        )
       cfg_path = args.resume / "config.json"
       if not cfg_path.is_file():
         raise ValueError(f"--resume {args.resume}: no config.json there; not a run folder")

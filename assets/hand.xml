@@ -10,9 +10,9 @@
 <mujoco model="regrasp_hand">
   <!-- Hinge ranges below are radians: MuJoCo's default angle unit is degrees. -->
   <compiler angle="radian" autolimits="true" inertiafromgeom="true"/>
-  <!-- Elliptic cones with impratio 10 keep sub-friction-angle creep under 0.4 mm over 5 s;
-       Newton with 10 iterations and 10 line-search steps is enough for MJX (MuJoCo C needs more
-       line-search steps: regrasp_mjx.sim raises them). -->
+  <!-- Elliptic cones with impratio 10 keep sub-friction-angle creep to 0.04-0.36 mm over 3 s
+       (tests/test_physics.py); Newton with 10 iterations and 10 line-search steps is enough
+       for MJX (MuJoCo C needs more line-search steps: regrasp_mjx.sim raises them). -->
   <option timestep="0.002" cone="elliptic" impratio="10" solver="Newton" iterations="10"
           ls_iterations="10">
     <!-- The object is a child of the hand (it rides the rail); without this flag MuJoCo drops

@@ -141,26 +141,35 @@ def load_model(name: str = "cuboid", palm: str = "pads") -> mujoco.MjModel:
 
 
 def colliding_pairs(m: mujoco.MjModel) -> list[tuple[int, int]]:
-  """Geom pairs that MuJoCo's broad phase may test: contype/conaffinity and parent filtering."""
+  """Geom pairs that MuJoCo's and MJX's broad phase may test.
+
+  The rules of mujoco/mjx/_src/collision_driver.py, which MuJoCo C shares: contype/conaffinity,
+  <exclude> body pairs, no pair within one weld body, and parent-child filtering, which never
+  applies when either weld body is the world (a world geom still touches a free body, whose
+  parent the world is); plane-plane and plane-hfield are skipped; explicit <pair>s are added.
+  """
   filter_parent = not (m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
+  excluded = {int(s) for s in m.exclude_signature}
+  weld, parent = m.body_weldid, m.body_parentid
   pairs = []
   for g1 in range(m.ngeom):
     for g2 in range(g1 + 1, m.ngeom):
-      b1, b2 = m.geom_bodyid[g1], m.geom_bodyid[g2]
-      if b1 == b2:
-        continue
       compatible = (m.geom_contype[g1] & m.geom_conaffinity[g2]) or (
         m.geom_contype[g2] & m.geom_conaffinity[g1]
       )
       if not compatible:
         continue
-      root1, root2 = m.body_weldid[b1], m.body_weldid[b2]
-      if root1 == root2:
+      b1, b2 = sorted((int(m.geom_bodyid[g1]), int(m.geom_bodyid[g2])))
+      if (b1 << 16) + b2 in excluded:
         continue
-      if filter_parent and (
-        m.body_weldid[m.body_parentid[root1]] == root2
-        or m.body_weldid[m.body_parentid[root2]] == root1
-      ):
+      w1, w2 = weld[b1], weld[b2]
+      if w1 == w2:
+        continue
+      parent_child = w1 == weld[parent[w2]] or w2 == weld[parent[w1]]
+      if filter_parent and w1 != 0 and w2 != 0 and parent_child:
+        continue
+      types = {_GEOM_TYPE_NAMES[int(m.geom_type[g])] for g in (g1, g2)}
+      if types in ({"plane"}, {"plane", "hfield"}):
         continue
       pairs.append((g1, g2))
   pairs.extend(zip(m.pair_geom1.tolist(), m.pair_geom2.tolist(), strict=True))

@@ -56,6 +56,27 @@ def list_checkpoints(directory: str | pathlib.Path) -> list[pathlib.Path]:
   return sorted(p for p in directory.iterdir() if _NAME.match(p.name))
 
 
+def set_aside(directory: str | pathlib.Path) -> list[pathlib.Path]:
+  """Moves every checkpoint in ``directory`` into a new ``unloadable_<n>/`` folder inside it (not
+  a checkpoint folder to list_checkpoints) and returns their new paths: for a run that starts
+  again from scratch beside checkpoints that do not load, which would otherwise outrank (and
+  make save() prune) the new run's. Nothing is deleted."""
+  directory = pathlib.Path(directory)
+  found = list_checkpoints(directory)
+  if not found:
+    return []
+  n = 0
+  while (directory / f"unloadable_{n}").exists():
+    n += 1
+  aside = directory / f"unloadable_{n}"
+  aside.mkdir()
+  moved = []
+  for p in found:
+    p.rename(aside / p.name)
+    moved.append(aside / p.name)
+  return moved
+
+
 def stale_temporaries(directory: str | pathlib.Path) -> list[pathlib.Path]:
   """Temporary checkpoint files left by a write that was killed before its rename."""
   directory = pathlib.Path(directory)

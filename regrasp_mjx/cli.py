@@ -131,5 +131,20 @@ def overrides(args: argparse.Namespace) -> dict[str, dict]:
 
 def apply(cfg: config_lib.TrainConfig, ov: dict[str, dict]) -> config_lib.TrainConfig:
   """A copy of cfg with the given overrides (validated by each dataclass)."""
-  subs = {sec: dataclasses.replace(getattr(cfg, sec), **ov[sec]) for sec in SECTIONS if sec in ov}
+  subs = {}
+  for sec in SECTIONS:
+    if sec in ov:
+      try:
+        subs[sec] = dataclasses.replace(getattr(cfg, sec), **ov[sec])
+      except ValueError as e:
+        raise ValueError(flag_error(sec, e)) from e
   return dataclasses.replace(cfg, **subs, **ov.get("top", {}))
+
+
+def flag_error(section: str, e: ValueError) -> str:
+  """A section's check message, led by its flag when it starts with a field's name
+  ("learning_rate must be ..." under gail: "--gail.learning-rate: learning_rate must be ...")."""
+  msg = str(e)
+  name = msg.split(" ", 1)[0]
+  fields = {f.name for f in dataclasses.fields(SECTIONS[section])}
+  return f"--{section}.{name.replace('_', '-')}: {msg}" if name in fields else msg

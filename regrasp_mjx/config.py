@@ -9,10 +9,21 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 import pathlib
 from typing import Any
 
 from regrasp_mjx import assets
+
+
+def _check_finite(obj, names: tuple[str, ...], low: float = 0.0, strict: bool = False) -> None:
+  """ValueError naming the first of ``names`` that is not a finite number >= low (> if strict);
+  a bare ``x < low`` lets NaN through."""
+  for name in names:
+    v = getattr(obj, name)
+    ok = isinstance(v, numbers.Real) and math.isfinite(v) and (v > low if strict else v >= low)
+    if not ok:
+      raise ValueError(f"{name} must be a finite number {'>' if strict else '>='} {low:g}, got {v}")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -32,7 +43,8 @@ class EnvConfig:
   throughput, BENCHMARKS.md)."""
   episode_steps: int = 150
   """Control steps before an episode is truncated (3 s at 50 Hz; the scripted expert needs at
-  most about 90 even at friction 0.5 with the settle phase)."""
+  most 93-98 in the paper's definition and 118-123 with success_after_grip's settle phase, the
+  hammer near friction 0.5: C twin, 100 episodes per object, mu 0.1-0.5, 100-200 g, seeds 0-2)."""
   wrist_step_rad: float = 0.01
   """Wrist-target increment of actions 1 (+) and 2 (-), the paper's 0.01 rad."""
   wrist_limit_rad: float = 0.88
@@ -107,11 +119,14 @@ class EnvConfig:
     assets.check_object(self.object)
     if self.palm not in assets.PALMS:
       raise ValueError(f"unknown palm {self.palm!r}; expected one of {', '.join(assets.PALMS)}")
+    _check_finite(self, ("sim_dt", "ctrl_dt"), strict=True)
     ratio = self.ctrl_dt / self.sim_dt
-    if self.sim_dt <= 0 or self.ctrl_dt <= 0 or abs(ratio - round(ratio)) > 1e-6:
+    if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
       raise ValueError(
         f"ctrl_dt {self.ctrl_dt} must be a positive multiple of sim_dt {self.sim_dt}"
       )
+    _check_finite(self, ("wrist_step_rad", "grip_radius_mm", "drop_distance_mm"), strict=True)
+    _check_finite(self, ("drop_penalty", "goal_min_mm", "goal_max_mm"))
     if self.episode_steps < 1:
       raise ValueError(f"episode_steps must be >= 1, got {self.episode_steps}")
     if not 0 <= self.goal_min_mm <= self.goal_max_mm:
@@ -131,18 +146,17 @@ class EnvConfig:
     for name in ("settle_steps", "obs_delay_steps", "solver_iterations", "ls_iterations"):
       if getattr(self, name) < 0:
         raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-    for name in (
-      "grip_close_s",
-      "grip_latency_s",
-      "obs_noise_mm",
-      "obs_noise_rad",
-      "solver_tolerance",
-    ):
-      v = getattr(self, name)
-      if not (v >= 0 and math.isfinite(v)):
-        raise ValueError(f"{name} must be a finite number >= 0, got {v}")
-    if not (self.tilt_shaping >= 0 and math.isfinite(self.tilt_shaping)):
-      raise ValueError(f"tilt_shaping must be a finite number >= 0, got {self.tilt_shaping}")
+    _check_finite(
+      self,
+      (
+        "grip_close_s",
+        "grip_latency_s",
+        "obs_noise_mm",
+        "obs_noise_rad",
+        "solver_tolerance",
+        "tilt_shaping",
+      ),
+    )
     if not 0 < self.shaping_discount <= 1:
       raise ValueError(f"shaping_discount must be in (0, 1], got {self.shaping_discount}")
     if not 0 <= self.fault_nan_rate <= 1:
@@ -280,9 +294,8 @@ class PPOConfig:
       raise ValueError(
         f"need 0 < discount < 1 and 0 <= gae_lambda <= 1, got {self.discount}, {self.gae_lambda}"
       )
-    for name in ("learning_rate", "clip_eps", "max_grad_norm", "reward_scale"):
-      if not getattr(self, name) > 0:
-        raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+    _check_finite(self, ("learning_rate", "clip_eps", "max_grad_norm", "reward_scale"), strict=True)
+    _check_finite(self, ("entropy_cost", "value_cost"))
     for name in ("num_minibatches", "update_epochs"):
       if getattr(self, name) < 1:
         raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -306,17 +319,16 @@ class GAILConfig:
   removing the survival bias of the positive reward -log(1 - D)."""
 
   def __post_init__(self):
-    if self.learning_rate <= 0 or self.disc_updates < 1:
-      raise ValueError(
-        f"need learning_rate > 0 and disc_updates >= 1, got {self.learning_rate}, {self.disc_updates}"
-      )
-    if self.env_reward_weight < 0 or self.grad_penalty < 0:
-      raise ValueError("env_reward_weight and grad_penalty must be >= 0")
+    _check_finite(self, ("learning_rate",), strict=True)
+    _check_finite(self, ("env_reward_weight", "grad_penalty"))
+    if self.disc_updates < 1:
+      raise ValueError(f"disc_updates must be >= 1, got {self.disc_updates}")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class BCConfig:
-  """Behaviour cloning: cross-entropy of the policy on the demonstrations."""
+  """Behaviour cloning: cross-entropy of the policy on the demonstrations (its gradients are
+  clipped to ppo.max_grad_norm's global norm, as PPO's are)."""
 
   learning_rate: float = 1e-3
   """Adam step size."""
@@ -326,8 +338,11 @@ class BCConfig:
   """SGD steps per jitted epoch."""
 
   def __post_init__(self):
-    if self.learning_rate <= 0 or self.batch_size < 1 or self.steps_per_epoch < 1:
-      raise ValueError("BC learning_rate, batch_size and steps_per_epoch must be positive")
+    _check_finite(self, ("learning_rate",), strict=True)
+    if self.batch_size < 1 or self.steps_per_epoch < 1:
+      raise ValueError(
+        f"need batch_size >= 1 and steps_per_epoch >= 1, got {self.batch_size}, {self.steps_per_epoch}"
+      )
 
 
 ALGOS = ("gail", "ppo", "bc")
@@ -394,8 +409,7 @@ class TrainConfig:
     ):
       if getattr(self, name) < 1:
         raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-    if self.checkpoint_every_s < 0:
-      raise ValueError(f"checkpoint_every_s must be >= 0, got {self.checkpoint_every_s}")
+    _check_finite(self, ("checkpoint_every_s",))
     if self.max_episodes < 0 or not 0 <= self.target_success <= 1:
       raise ValueError(
         f"need max_episodes >= 0 and 0 <= target_success <= 1, got {self.max_episodes}, {self.target_success}"

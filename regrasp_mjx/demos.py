@@ -14,7 +14,7 @@ Format (schema version 1), one ``.npz`` loaded with ``allow_pickle=False``:
 | ``mass_g`` | float32 | [E] | object mass per episode |
 | ``goal_mm`` | float32 | [E] | goal per episode |
 | ``success`` | bool | [E] | whether the episode succeeded |
-| ``metadata`` | uint8 | [M] | UTF-8 JSON: obs_names, env config, source |
+| ``metadata`` | uint8 | [M] | UTF-8 JSON: obs_names (obs_dim strings), env config, source |
 
 Needs numpy and mujoco only (the recorder drives the MuJoCo C twin with the scripted expert).
 """
@@ -136,8 +136,15 @@ def validate(arrays: dict[str, np.ndarray], name: str = "demonstrations") -> Dem
     raise DemoFileError(str(e)) from e
   if not isinstance(meta, dict) or "obs_names" not in meta:
     fail("metadata must be a JSON object with obs_names")
-  if len(meta["obs_names"]) != obs.shape[1]:
-    fail(f"metadata lists {len(meta['obs_names'])} obs_names but obs has {obs.shape[1]} columns")
+  names = meta["obs_names"]
+  if not isinstance(names, list) or not all(isinstance(s, str) for s in names):
+    got = repr(names)
+    fail(
+      "metadata obs_names must be a list of strings, one per obs column, got "
+      + (got if len(got) <= 60 else got[:57] + "...")
+    )
+  if len(names) != obs.shape[1]:
+    fail(f"metadata lists {len(names)} obs_names but obs has {obs.shape[1]} columns")
   return Demos(
     obs=obs,
     actions=acts,
@@ -200,8 +207,11 @@ def record_expert(cfg: EnvConfig, episodes: int, seed: int = 0) -> Demos:
   from regrasp_mjx import expert
   from regrasp_mjx.sim import RegraspSim
 
-  sim = RegraspSim(cfg, seed=seed)
-  rng = np.random.default_rng(seed)
+  # Independent streams: seeding both generators with ``seed`` made each goal magnitude reuse
+  # a uniform that the twin had drawn for an earlier episode's friction or mass.
+  sim_seq, goal_seq = np.random.SeedSequence(seed).spawn(2)
+  sim = RegraspSim(cfg, seed=int(sim_seq.generate_state(1)[0]))
+  rng = np.random.default_rng(goal_seq)
   out = []
   for i in range(episodes):
     mag = rng.uniform(cfg.goal_min_mm, cfg.goal_max_mm)

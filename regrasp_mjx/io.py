@@ -44,12 +44,17 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> pathlib.Path:
       # os.write and os.fsync errors (ENOSPC, EIO) carry no file name; name the final file.
       raise OSError(e.errno, e.strerror or str(e), str(path)) from e
     raise
-  dir_fd = os.open(path.parent, os.O_RDONLY)
+  fsync_dir(path.parent)
+  return path
+
+
+def fsync_dir(directory: str | os.PathLike) -> None:
+  """Flushes ``directory``'s entries (a rename into it) to disk."""
+  dir_fd = os.open(directory, os.O_RDONLY)
   try:
     os.fsync(dir_fd)
   finally:
     os.close(dir_fd)
-  return path
 
 
 def atomic_save_npz(path: str | os.PathLike, arrays: Mapping[str, np.ndarray]) -> pathlib.Path:

@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import os
 import pathlib
+import shutil
+import tempfile
 from collections.abc import Sequence
 
 import mujoco
 import numpy as np
 
-from regrasp_mjx import assets, mdp
+from regrasp_mjx import assets, io, mdp
 
 GOAL_RGBA = np.array([0.9, 0.1, 0.1, 0.8], np.float32)
 # In front of the rail (towards the side camera at +x): wider than every object's half-width.
@@ -98,11 +100,35 @@ def render_frames(
 
 
 def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: float) -> pathlib.Path:
-  """Writes RGB frames as MP4 (``mp4v``) or, for a ``.gif`` path or without an MP4 writer, GIF."""
+  """Writes RGB frames as MP4 (``mp4v``) or, for a ``.gif`` path or without an MP4 writer, GIF.
+
+  Atomically, as ``io.atomic_write_bytes`` writes, so an interrupted ``eval.py --video`` leaves
+  no truncated video under the final name: the file is encoded under its final name (whose
+  suffix picks OpenCV's container) inside a hidden temporary folder beside ``path``, fsynced and
+  renamed into place. A failure removes the folder; one a killed process leaves behind is named
+  as ``io.is_temporary`` recognises (``.NAME.*.tmp``).
+  """
   path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
   if not frames:
     raise ValueError(f"{path}: no frames to write")
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp_dir = pathlib.Path(
+    tempfile.mkdtemp(prefix=f".{path.name}.", suffix=io.TMP_SUFFIX, dir=path.parent)
+  )
+  try:
+    written = _write_frames(frames, tmp_dir / path.name, fps)
+    final = path.with_suffix(written.suffix)  # .gif where no MP4 writer opened
+    with open(written, "rb") as f:
+      os.fsync(f.fileno())
+    os.replace(written, final)
+  finally:
+    shutil.rmtree(tmp_dir, ignore_errors=True)
+  io.fsync_dir(final.parent)
+  return final
+
+
+def _write_frames(frames: Sequence[np.ndarray], path: pathlib.Path, fps: float) -> pathlib.Path:
+  """``write_video``'s encoding, straight to ``path`` (or its ``.gif`` sibling); returns it."""
   if path.suffix.lower() != ".gif":
     import cv2
 

@@ -183,6 +183,16 @@ def _scalar_rows(epoch: int, metrics: dict[str, np.ndarray], seeds: int, extra: 
   return rows
 
 
+def _last_eval(rows: list[dict], seeds: int) -> list[float]:
+  """Each seed's latest evaluation success in ``rows`` (NaN where it has none)."""
+  last = [math.nan] * seeds
+  for r in rows:
+    v = r.get("eval/success")
+    if v is not None and v == v and r["seed"] < seeds:
+      last[r["seed"]] = float(v)
+  return last
+
+
 def _plot(run_dir: pathlib.Path, rows: list[dict]) -> None:
   import io as _io
 
@@ -192,10 +202,14 @@ def _plot(run_dir: pathlib.Path, rows: list[dict]) -> None:
   import matplotlib.pyplot as plt
 
   seeds = sorted({r["seed"] for r in rows})
+  # BC does not act while it learns (env_steps stay 0): its curves run over epochs.
+  x_key, x_label = (
+    ("env_steps", "environment steps") if any(r["env_steps"] for r in rows) else ("epoch", "epoch")
+  )
   fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
   for s in seeds:
     rs = [r for r in rows if r["seed"] == s]
-    steps = [r["env_steps"] for r in rs]
+    steps = [r[x_key] for r in rs]
     wall = [r["train_s"] for r in rs]
     ev = [r.get("eval/success", math.nan) for r in rs]
     tr = [r.get("train/success_rate", math.nan) for r in rs]
@@ -204,11 +218,11 @@ def _plot(run_dir: pathlib.Path, rows: list[dict]) -> None:
     axes[0].plot(steps, tr, "--", alpha=0.6, label=f"train, seed {s}")
     axes[1].plot(wall, ev, "o-", label=f"seed {s}")
     axes[2].plot(steps, ret, label=f"seed {s}")
-  axes[0].set(xlabel="environment steps", ylabel="success rate", ylim=(-0.02, 1.02))
+  axes[0].set(xlabel=x_label, ylabel="success rate", ylim=(-0.02, 1.02))
   axes[1].set(
     xlabel="wall-clock s (training, after compilation)", ylabel="eval success", ylim=(-0.02, 1.02)
   )
-  axes[2].set(xlabel="environment steps", ylabel="mean env reward per step")
+  axes[2].set(xlabel=x_label, ylabel="mean env reward per step")
   axes[0].legend(fontsize=7)
   fig.suptitle(run_dir.name)
   fig.tight_layout()
@@ -250,7 +264,13 @@ def train(
     rows = [r for r in record.get("rows", []) if r["epoch"] <= start_epoch]
     log(f"resumed from {path} at epoch {start_epoch}")
   elif resume:
-    log(f"no valid checkpoint in {ckpt_dir}; starting from scratch")
+    # Set aside what did not load, or the new run's checkpoints (lower epochs) would be the ones
+    # save() prunes, and the next --resume would start from scratch again.
+    aside = checkpoint.set_aside(ckpt_dir)
+    moved = (
+      f"; its {len(aside)} unloadable checkpoint(s) moved to {aside[0].parent}" if aside else ""
+    )
+    log(f"no valid checkpoint in {ckpt_dir}{moved}; starting from scratch")
   # A fresh state (a small program of its own: 3 s of compiling on an H200) is made while the
   # programs compile for the template's shapes, and the untrained policy is evaluated (epoch 0,
   # so every curve starts where learning started) as soon as the evaluation has compiled.
@@ -306,11 +326,11 @@ def train(
       file=sys.stderr,
       dynamic_ncols=True,
     )
-  last_eval = [math.nan] * cfg.seeds
+  last_eval = _last_eval(rows, cfg.seeds)  # a resumed run's, from its checkpoint's rows
   host_s = time.perf_counter() - host0
   last_save = time.perf_counter()
   time_to_target = steps_to_target = None
-  epoch = start_epoch
+  done = start_epoch  # epochs trained, this process's and before
   try:
     for epoch in range(start_epoch, cfg.epochs):
       t0 = time.perf_counter()
@@ -323,7 +343,11 @@ def train(
             f"non-finite {k} at epoch {epoch} (update {int(np.asarray(ts.updates).max())}); "
             f"the last good checkpoint is kept in {ckpt_dir}"
           )
-      if (epoch + 1) % cfg.eval_every == 0 or epoch + 1 == cfg.epochs:
+      done = epoch + 1
+      # A stop on max_episodes evaluates too: the result and the export name this policy's.
+      out_of_episodes = bool(cfg.max_episodes and float(np.min(m["episodes"])) >= cfg.max_episodes)
+      evaluated = out_of_episodes or done % cfg.eval_every == 0 or done == cfg.epochs
+      if evaluated:
         t0 = time.perf_counter()
         em = jax.device_get(evaluate(ts, jax.random.split(eval_key, cfg.seeds)))
         eval_s += time.perf_counter() - t0
@@ -346,14 +370,15 @@ def train(
         r["episodes"] = float(np.asarray(m["episodes"])[s])
       rows.extend(new_rows)
       if tb is not None:
+        # BC does not act while it learns: its scalars go by epoch, not by its 0 env steps.
+        step = done if cfg.algo == "bc" else int(np.asarray(m["env_steps"]).mean())
         for k, v in m.items():
-          tb.add_scalar(k, float(np.mean(v)), int(np.asarray(m["env_steps"]).mean()))
+          tb.add_scalar(k, float(np.mean(v)), step)
       mean_eval = float(np.mean(last_eval))
-      if time_to_target is None and cfg.target_success and mean_eval >= cfg.target_success:
+      reached = evaluated and bool(cfg.target_success) and mean_eval >= cfg.target_success
+      if time_to_target is None and reached:
         time_to_target, steps_to_target = train_s, float(np.mean(m["env_steps"]))
-      stop = (cfg.target_success and mean_eval >= cfg.target_success) or (
-        cfg.max_episodes and float(np.min(m["episodes"])) >= cfg.max_episodes
-      )
+      stop = reached or out_of_episodes
       if (
         stop or epoch + 1 == cfg.epochs or time.perf_counter() - last_save >= cfg.checkpoint_every_s
       ):
@@ -391,14 +416,14 @@ def train(
   host = jax.device_get(ts)
   for s in range(cfg.seeds):
     one = jax.tree.map(lambda x, s=s: x[s], host)
-    extra = {"eval_success": last_eval[s], "epochs": epoch + 1}
+    extra = {"eval_success": last_eval[s], "epochs": done}
     export_policy(run_dir / f"policy_seed{s}.npz", cfg, one.policy_params, one.normalizer, s, extra)
     if s == 0:
       export_policy(run_dir / "policy.npz", cfg, one.policy_params, one.normalizer, s, extra)
   return RunResult(
     run_dir=run_dir,
     eval_success=last_eval,
-    epochs=epoch + 1,
+    epochs=done,
     env_steps=float(np.mean(np.asarray(host.env_steps))),
     compile_s=compile_s,
     train_s=train_s,

@@ -362,7 +362,8 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     return ts, {**sums, **means, "env_steps": ts.env_steps, "episodes": ts.episodes}
 
   # ----------------------------------------------------------------------------------- evaluate
-  eval_env = RegraspEnv(dataclasses.replace(cfg.env, obs_noise_mm=cfg.env.obs_noise_mm))
+  # The training environment: evaluation sees its observation noise and delay too.
+  eval_env = env
   horizon = cfg.env.episode_steps
 
   def evaluate(ts: TrainState, key):

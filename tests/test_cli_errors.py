@@ -7,6 +7,7 @@ belongs), out-of-range numbers and unknown names. All are real subprocesses, run
 and must fail before anything is compiled: the whole table takes seconds, not minutes.
 """
 
+import json
 import os
 import pathlib
 import pickle
@@ -41,6 +42,13 @@ def files(tmp_path_factory):
   K = [[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]]
   CameraCalibration(np.array(K), np.zeros(5), (640, 480)).save(d / "camera.json")
   MarkerSetup.from_scene(HandScene()).save(d / "marker.json")
+  marker = json.loads((d / "marker.json").read_text())
+  for name, field, value in [
+    ("marker_str_size", "marker_size_mm", "50"),
+    ("marker_null_size", "marker_size_mm", None),
+    ("marker_null_id", "marker_id", None),
+  ]:
+    (d / f"{name}.json").write_text(json.dumps({**marker, field: value}))
   (d / "run").mkdir()
   (d / "run" / "config.json").write_bytes(pickle.dumps({"algo": "gail"}))
   return d
@@ -84,6 +92,13 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
   sim = [sys.executable, "-m", "regrasp_mjx.deploy.simrobot", "--duration-s", "0.5"]
   teleop = [sys.executable, "-m", "regrasp_mjx.deploy.teleop"]
   glove = teleop + ["glove", "--robot", "127.0.0.1:9", "--duration-s", "0.5"]
+  keyboard = teleop + ["keyboard", "--robot", "127.0.0.1:9", "--duration-s", "0.5"]
+  record = teleop + ["record", "--out", str(d / "t.npz"), "--timeout-s", "0.5"]
+  # Fail without a network: .invalid never resolves (RFC 2606), and 10.255.255.1 is no address
+  # of this host, so binding it fails at once (EADDRNOTAVAIL).
+  nohost, unbindable = "nosuchhost.invalid", "10.255.255.1"
+  cannot_bind = "cannot bind (Cannot assign requested address)"
+  marker_size = ("marker_size_mm must be a finite number > 0 (mm)",)
   return [
     # train.py (test_training covers --num-envs -4, --object anvil, --demos missing.npz, ...)
     (train + ["--demos", folder], (folder, "is a directory")),
@@ -132,7 +147,29 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (deploy_with(log=f"{under}.csv"), below),
     (deploy_with(camera=missing), (missing, "no such file")),
     (deploy_with(goals="5000"), "--goals must be finite"),
+    (deploy_with(goals="a,b"), ("--goals expects comma-separated numbers in mm", "got 'a,b'")),
+    (deploy_with(trials="-1"), "--trials must be >= 1, got -1"),
+    (deploy_with(seed="-1"), "--seed must be an integer in [0, "),
     (deploy_with(realtime_factor="0"), "realtime factor"),
+    (deploy_with(camera_fps="nan"), "--camera-fps must be finite and > 0, got nan"),
+    (deploy_with(marker=str(d / "marker_str_size.json")), marker_size + ("got '50'",)),
+    (deploy_with(marker=str(d / "marker_null_size.json")), marker_size + ("got None",)),
+    (
+      deploy_with(marker=str(d / "marker_null_id.json")),
+      "marker_null_id.json: marker_id must be an integer >= 0, got None",
+    ),
+    *[
+      (
+        deploy_with(clock_offset_s=v),
+        f"--clock-offset-s: expected a finite number of seconds or 'auto', got '{v}'",
+      )
+      for v in ("inf", "nan", "foo")
+    ],
+    (deploy_with(return_timeout_s="nan"), "return_timeout_s must be finite and >= 0, got nan"),
+    (deploy_with(grip_lead_s="nan"), "grip_lead_s must be finite and >= 0, got nan"),
+    (deploy_with(robot=nohost + ":5"), f"--robot {nohost}:5: cannot resolve host '{nohost}'"),
+    (deploy_with(robot="nocolon"), "--robot: expected HOST:PORT, got 'nocolon'"),
+    (deploy_with(camera=f"udp:{nohost}:9"), f"--camera {nohost}:9: cannot resolve host"),
     (deploy_with(frobnicate="1"), "unrecognized arguments: --frobnicate"),
     # python -m regrasp_mjx.deploy.simrobot
     (sim + ["--object", "anvil"], "unknown object 'anvil'"),
@@ -142,6 +179,16 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (sim + ["--trial-log", folder], (folder, "is a directory")),
     (sim + ["--write-setup", text], (text, "is a file")),
     (sim + ["--trial-log", f"{under}.csv"], below),
+    (sim + ["--friction", "2,1"], "--friction 2,1: friction_range must satisfy 0 < lo <= hi <= 2"),
+    (sim + ["--friction", "nan"], "--friction nan: friction_range must satisfy"),
+    (sim + ["--mass-g", "-5"], "--mass-g -5: mass_range_g must satisfy 0 < lo <= hi <= 5000 g"),
+    (sim + ["--grip-latency-s", "-1"], "--grip-latency-s -1.0: grip_latency_s must be a finite"),
+    (sim + ["--noise-sigma", "nan"], "--noise-sigma must be a finite number >= 0, got nan"),
+    (sim + ["--camera-fps", "inf"], "--camera-fps must be a finite number > 0, got inf"),
+    (sim + ["--duration-s", "nan"], "--duration-s must be a finite number >= 0"),
+    (sim + ["--host", unbindable], (f"--host {unbindable} --port 0", cannot_bind)),
+    (sim + ["--host", nohost], f"--host {nohost}: cannot resolve host '{nohost}'"),
+    (sim + ["--trial-log", str(d / "t.csv"), "--host", unbindable], cannot_bind),
     (sim + ["--frobnicate"], "unrecognized arguments: --frobnicate"),
     # python -m regrasp_mjx.deploy.teleop glove|keyboard|record
     (glove + ["--source", f"csv:{missing}"], (missing, "No such file")),
@@ -151,6 +198,14 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (teleop + ["record", "--out", folder, "--timeout-s", "0.5"], (folder, "is a directory")),
     (teleop + ["record", "--out", f"{under}.npz", "--timeout-s", "0.5"], below),
     (teleop + ["record", "--out", str(d / "t.npz"), "--object", "anvil"], "unknown object"),
+    (record + ["--port", "99999"], "--port must be in [0, 65535], got 99999"),
+    (record + ["--host", unbindable], (f"--host {unbindable} --port 0", cannot_bind)),
+    (record + ["--host", nohost], f"--host {nohost}: cannot resolve host '{nohost}'"),
+    (record + ["--episodes", "0"], "--episodes must be >= 1, got 0"),
+    (glove + ["--robot", f"{nohost}:5"], f"--robot {nohost}:5: cannot resolve host '{nohost}'"),
+    (glove + ["--rate-hz", "inf"], "--rate-hz must be finite and > 0, got inf"),
+    (glove + ["--duration-s", "nan"], "--duration-s must be finite and >= 0"),
+    (keyboard + ["--step-rad", "nan"], "--step-rad must be finite and in (0, 0.88] rad, got nan"),
     (teleop + ["mouse"], "invalid choice: 'mouse'"),
   ]
 
@@ -181,6 +236,9 @@ def test_every_command_rejects_bad_input_in_one_line(files):
       cmd = " ".join(a.replace(str(files), "D") for a in argv[1:])
       failures.append(f"{cmd}\n  -> rc {r.returncode}, want {want!r}, stderr: {r.stderr[-800:]}")
   assert not failures, f"{len(failures)} of {len(cases)} failed:\n" + "\n".join(failures)
+  # A refused command leaves nothing behind: simrobot's --trial-log t.csv (refused at the bind)
+  # and teleop record's --out t.npz are never made.
+  assert not (files / "t.csv").exists() and not (files / "t.npz").exists()
 
 
 def test_xla_flags_keep_the_users_flags():

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -218,6 +219,76 @@ def test_motion_fit_and_prediction():
     run.ControllerConfig(grip_model="quadratic")
   with pytest.raises(ValueError, match="fit_frames must be an integer >= 3"):
     run.ControllerConfig(fit_frames=2)
+
+
+def _number_fields(cls):
+  return [f.name for f in dataclasses.fields(cls) if isinstance(f.default, float)]
+
+
+@pytest.mark.parametrize("cls", [run.ControllerConfig, simrobot.SimRobotConfig])
+def test_configs_refuse_non_finite_numbers(cls):
+  # NaN passes every "x < 0" check: each float field must refuse it, and infinity too (a NaN
+  # return timeout never expires; a NaN noise sigma turned the camera's noise off).
+  names = _number_fields(cls)
+  assert {"return_timeout_s", "noise_sigma"} & set(names)  # the scan found the fields
+  for name in names:
+    for bad in (math.nan, math.inf):
+      with pytest.raises(ValueError, match=f"{name} must be (a )?finite"):
+        cls(**{name: bad})
+  cls(clock_offset_s=-0.25)  # an offset may be negative: the robot's clock runs ahead
+  cls(clock_offset_s=None)
+
+
+def test_marker_setup_file_fields_are_checked(tmp_path):
+  good = run.MarkerSetup.from_scene(simrobot.S.HandScene())
+  path = good.save(tmp_path / "marker.json")
+  assert run.MarkerSetup.load(path) == good
+  obj = json.loads(path.read_text())
+  # JSON integers where floats belong, and an integral float id, are the same setup.
+  path.write_text(json.dumps({**obj, "marker_size_mm": 50, "marker_id": 7.0}))
+  loaded = run.MarkerSetup.load(path)
+  assert (loaded.marker_size_mm, loaded.marker_id) == (50.0, 7)
+  assert type(loaded.marker_size_mm) is float and type(loaded.marker_id) is int
+  row = obj["palm_from_camera"][0]
+  for field, value, want in [
+    ("marker_size_mm", "50", "marker_size_mm must be a finite number > 0 (mm), got '50'"),
+    ("marker_size_mm", None, "marker_size_mm must be a finite number > 0 (mm), got None"),
+    ("marker_size_mm", -5, "marker_size_mm must be a finite number > 0"),
+    ("marker_id", None, "marker_id must be an integer >= 0, got None"),
+    ("marker_id", True, "marker_id must be an integer >= 0, got True"),
+    ("marker_id", 7.5, "marker_id must be an integer >= 0, got 7.5"),
+    ("kind", "barcode", "kind must be 'aruco' or 'qr'"),
+    ("palm_from_camera", [row] * 3, "palm_from_camera must be 4 rows of 4 finite numbers"),
+    ("palm_from_camera", [[*row[:3], None]] * 4, "palm_from_camera must be 4 rows of 4"),
+    ("marker_offset_mm", [0, "55", 30], r"marker_offset_mm must be 3 finite numbers"),
+    ("marker_size_mm", ..., "missing field marker_size_mm"),
+  ]:
+    broken = {k: v for k, v in obj.items() if k != field}
+    if value is not ...:
+      broken[field] = value
+    path.write_text(json.dumps(broken))
+    with pytest.raises(ValueError) as e:
+      run.MarkerSetup.load(path)
+    assert str(e.value).startswith(f"marker setup {path}: ") and want in str(e.value), e.value
+
+
+def test_log_columns_are_the_documented_ones():
+  doc = (REPO / "docs" / "DEPLOY_LOOP.md").read_text()
+  listed = doc.split("**Log** (`--log`, one row per tick): `", 1)[1].split("`", 1)[0]
+  assert tuple(c.strip() for c in listed.split(",")) == run.LOG_COLUMNS
+
+
+def test_a_failed_bind_leaks_no_socket():
+  # The link binds first; the camera bind failing after it must close the link's socket.
+  def open_fds():
+    return len(os.listdir("/proc/self/fd"))
+
+  before = open_fds()
+  with pytest.raises(OSError, match="Cannot assign requested address") as e:
+    simrobot.SimRobot(camera_bind=("10.255.255.1", 0))  # no address of this host
+  # Counted while the traceback (and so the half-built robot) is alive: garbage collection
+  # would close a leaked socket only later, as a long-running caller may never see.
+  assert open_fds() == before, e.value
 
 
 def test_quantized_actions_and_sources(tmp_path):

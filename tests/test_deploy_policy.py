@@ -159,6 +159,21 @@ def test_bad_observation(saved, obs, msg):
     pol.act(obs)
 
 
+def test_huge_finite_observation_is_not_refused(saved):
+  # 1e308 + 1e308 overflows the one-pass sum check, but every value is finite: the policy must
+  # act. With obs_clip 5 a huge value normalizes to the clip, as any value far out does.
+  pol = load_policy(saved[0])
+  huge, far = np.array([1e308, 1e308, 0.0, 0.0]), np.array([1e6, 1e6, 0.0, 0.0])
+  with np.errstate(over="ignore"):  # (1e308 - mean) / std overflows to inf before the clip
+    np.testing.assert_array_equal(pol.logits(huge), pol.logits(far))
+    assert pol.act(huge) == pol.act(far)
+    np.testing.assert_array_equal(pol.act(np.stack([far, huge])), [pol.act(far)] * 2)
+    np.testing.assert_array_equal(pol.logits(-huge), pol.logits(-far))
+    # A NaN beside the huge values is still found, at its own index.
+    with pytest.raises(ValueError, match=r"non-finite value at index \[0, 2\]: nan"):
+      pol.act([[1e308, 1e308, np.nan, 0.0], [0.0, 0.0, 0.0, 0.0]])
+
+
 def _mutations():
   """(name, change to the arrays of a good file, expected message)."""
 

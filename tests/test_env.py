@@ -5,6 +5,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -22,6 +23,24 @@ def test_friction_and_mass_vary_within_one_batch(cuboid_env, mjx_trajectories):
   # soft wrist servo deflecting more under the heavier load (measured 2.5%).
   assert y["vary_0.1_100"] == pytest.approx(y["vary_0.1_200"], rel=0.05)
   env = cuboid_env
+  # ... which also holds if the mass never reaches MJX, so weigh the sticking mu-0.5 objects: the
+  # servo (stiffness kp, target 0.25 rad) deflects under the object's gravity torque about the
+  # wrist axis, m g (z sin(theta) - y cos(theta)) with (y, z) its centre of mass in the hand
+  # frame. The hand's own torque is common to both, so the 200 g - 100 g deflection is the
+  # difference of the two objects' torques over kp: measured 0.768 mrad, predicted 0.772. Had
+  # the mass not reached the physics, the two rollouts would be identical and differ by 0.
+  m = env.mj_model
+  d = mujoco.MjData(m)
+  mujoco.mj_forward(m, d)  # at qpos0 the hand frame is the world frame
+  y0, z = d.xipos[env.ids.object_body, 1:]
+  kp = m.actuator_gainprm[env.ids.wrist_act, 0]
+  defl, torque = {}, {}
+  for grams in (100, 200):
+    y_mm, w = mjx_trajectories[f"vary_0.5_{grams}"]
+    theta, y_obj = float(w[-50:].mean()), y0 + float(y_mm[-50:].mean()) / 1000.0
+    defl[grams] = theta - 0.25
+    torque[grams] = grams / 1000.0 * 9.81 * (z * np.sin(theta) - y_obj * np.cos(theta))
+  assert defl[200] - defl[100] == pytest.approx((torque[200] - torque[100]) / kp, rel=0.05), defl
   task = env.reset_task(jax.random.PRNGKey(0), friction=0.5, mass_g=200.0)
   np.testing.assert_allclose(float(env.model(task).body_mass[env.ids.object_body]), 0.2, rtol=1e-6)
 

@@ -7,6 +7,7 @@ subprocess that imports no jax.
 """
 
 import ctypes.util
+import dataclasses
 import importlib.util
 import json
 import os
@@ -268,6 +269,147 @@ def test_chunks_pad_and_join_on_the_host():
   np.testing.assert_array_equal(joined.object_mm, whole.object_mm)
   np.testing.assert_array_equal(joined.wrist_rad, whole.wrist_rad)
   np.testing.assert_array_equal(joined.qpos, whole.qpos)  # trials 1 and 4, from chunks 0 and 2
+
+
+def _encoded_run(grid, n_policies=2):
+  """An ObjectRun built by the sweep's host functions (trial_arrays, then _merge of a program
+  output) whose summary encodes each trial's own friction and mass: no program runs.
+
+  Paper error 100 mu + mass / 10 + 100 p mm (one value per cell and policy); trial n of a cell grips (at step 10 + c) when
+  n < c, where c = 3 i_mu + i_m names the cell by the indices of its mu and mass on the axes;
+  gripped trials settle, except in the last cell, where every grip drops after it.
+  """
+  t = ev.trial_arrays(grid, EnvConfig())
+  k, n = len(t["friction"]), grid.trials
+  i_mu = np.searchsorted(grid.friction, t["friction"].astype(np.float64).round(6))
+  i_m = np.searchsorted(grid.mass_g, t["mass_g"].astype(np.float64))
+  c = 3 * i_mu + i_m
+  gripped = (np.arange(k) % n) < c  # trials of a cell are contiguous: n = k mod N
+  per_policy = np.arange(n_policies)[:, None]
+  error = 100 * t["friction"].astype(np.float64) + t["mass_g"] / 10 + 100 * per_policy
+  last_cell = c == 3 * (len(grid.friction) - 1) + len(grid.mass_g) - 1
+  settled = gripped & ~last_cell
+
+  def flat(a):
+    return np.broadcast_to(a, (n_policies, k)).reshape(-1)
+
+  summary = ev.TrialSummary(
+    grip_step=flat(np.where(gripped, 10 + c, -1)),
+    paper_end_step=flat(np.where(gripped, 10 + c, 150)),
+    paper_error_mm=flat(error),
+    paper_dropped=flat(np.zeros(k, bool)),
+    settled_success=flat(settled),
+    settled_error_mm=flat(error + 0.5),
+    settled_dropped=flat(gripped & last_cell),
+    overshoot_mm=flat(np.zeros(k)),
+    nonfinite=flat(np.zeros(k, bool)),
+    end_step=flat(np.where(gripped, 20 + c, 150)),
+  )
+  traj = np.zeros((2, n_policies * k))
+  out = ev.RolloutOutput(summary, traj, traj, np.zeros((2, n_policies, 0, 1)), np.int32(150))
+  policies = [ev.Policy(f"p{i}") for i in range(n_policies)]
+  vk = np.zeros(0, np.int32)
+  run = ev._merge(
+    "cuboid", grid.settings[0], policies, t, vk, [(list(range(n_policies)), out)], 0.02
+  )
+  return run, policies, c
+
+
+def test_each_cell_gets_its_own_friction_and_mass():
+  """On a 2-friction x 3-mass grid, the trials, the records and the table all put each cell's
+  friction and mass where they belong (a swap of the two axes anywhere fails here)."""
+  grid = ev.Grid(objects=("cuboid",), friction=(0.2, 0.4), mass_g=(100.0, 150.0, 200.0), trials=5)
+  run, policies, _ = _encoded_run(grid)
+  n = grid.trials
+  # ObjectRun's documented order: trial k = (i_mu * n_mass + i_m) * N + n.
+  for i_mu, mu in enumerate(grid.friction):
+    for i_m, mass in enumerate(grid.mass_g):
+      k = slice((i_mu * 3 + i_m) * n, (i_mu * 3 + i_m + 1) * n)
+      np.testing.assert_allclose(run.friction[k], mu, rtol=1e-6)
+      np.testing.assert_array_equal(run.mass_g[k], mass)
+  records = ev.cell_records(run, grid, policies)
+  assert len(records) == 2 * 6
+  cells = {(r["policy"], round(r["friction"], 6), r["mass_g"]) for r in records}
+  assert cells == {(p.name, mu, m) for p in policies for mu in (0.2, 0.4) for m in grid.mass_g}
+  for r in records:
+    p = int(r["policy"][1:])
+    cell = 3 * grid.friction.index(r["friction"]) + grid.mass_g.index(r["mass_g"])
+    assert r["final_error_mm"] == pytest.approx(100 * r["friction"] + r["mass_g"] / 10 + 100 * p)
+    assert r["successes"] == cell and r["success"] == cell / n
+    assert r["time_to_goal_s"] == (pytest.approx((10 + cell) * 0.02) if cell else None)
+  # The table: rows policy x mass, columns friction (one object).
+  table = ev.format_table(records, "final_error_mm").splitlines()
+  for p in range(2):
+    for mass in grid.mass_g:
+      (line,) = [ln for ln in table if ln.split()[:2] == [f"p{p}", f"{mass:g}"]]
+      got = [float(v) for v in line.split("|")[1].split()]
+      assert got == [round(100 * mu + mass / 10 + 100 * p, 1) for mu in grid.friction], line
+  rates = ev.format_table(records, "success").splitlines()
+  for i_m, mass in enumerate(grid.mass_g):
+    (line,) = [ln for ln in rates if ln.split()[:2] == ["p0", f"{mass:g}"]]
+    assert line.split("|")[1].split() == [f"{(3 * i + i_m) / n:.2f}" for i in range(2)], line
+
+
+def test_video_captions_use_the_tables_criterion(cli):
+  """A gripped trial that then drops is a paper success but a settled failure: the caption of
+  its video says what the table counts."""
+  grid = ev.Grid(objects=("cuboid",), friction=(0.2, 0.4), mass_g=(100.0, 150.0, 200.0), trials=5)
+  run, policies, c = _encoded_run(grid)
+  k_drop = int(np.flatnonzero(c == 5)[0])  # the last cell: gripped, then dropped
+  k_won, k_none = int(np.flatnonzero(c == 4)[0]), int(np.flatnonzero(c == 0)[0])
+  for after, want in ((False, "success"), (True, "fail")):
+    g = dataclasses.replace(grid, success_after_grip=after)
+    result = ev.SweepResult(
+      ev.cell_records(run, g, policies), [run], g, EnvConfig(), policies, 0, 0, 1, 0
+    )
+    assert cli.trial_outcome(result, run, 1, k_drop) == want
+    assert cli.trial_outcome(result, run, 1, k_won) == "success"
+    assert cli.trial_outcome(result, run, 1, k_none) == "fail"
+    # The same count as the table's record of the cell.
+    (rec,) = [
+      r
+      for r in result.records
+      if r["policy"] == "p1" and r["mass_g"] == 200.0 and r["friction"] == 0.4
+    ]
+    outcomes = [cli.trial_outcome(result, run, 1, k) for k in range(k_drop, k_drop + grid.trials)]
+    assert outcomes.count("success") == rec["successes"]
+
+
+def test_write_video_leaves_no_partial_file(tmp_path):
+  """An interrupted write (Ctrl-C mid-encoding) keeps the previous file and leaves no temporary;
+  MP4 and GIF both."""
+  import cv2
+  from PIL import Image
+
+  from regrasp_mjx import render
+
+  frames = [np.full((48, 64, 3), 50 * i, np.uint8) for i in range(4)]
+  for name in ("v.mp4", "v.gif"):
+    assert render.write_video(frames, tmp_path / name, fps=10.0) == tmp_path / name
+  cap = cv2.VideoCapture(str(tmp_path / "v.mp4"))
+  n = 0
+  while cap.read()[0]:
+    n += 1
+  assert n == 4
+  with Image.open(tmp_path / "v.gif") as im:
+    assert im.n_frames == 4
+
+  class Interrupted(list):
+    """Frames whose iteration stops at the third, as a KeyboardInterrupt would."""
+
+    def __iter__(self):
+      yield from self[:2]
+      raise KeyboardInterrupt
+
+  for name in ("v.mp4", "v.gif"):
+    before = (tmp_path / name).read_bytes()
+    with pytest.raises(KeyboardInterrupt):
+      render.write_video(Interrupted(frames[::-1]), tmp_path / name, fps=10.0)
+    assert (tmp_path / name).read_bytes() == before, name
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["v.gif", "v.mp4"]  # no temporary left
+  with pytest.raises(ValueError, match="no frames"):
+    render.write_video([], tmp_path / "empty.mp4", fps=10.0)
+  assert not (tmp_path / "empty.mp4").exists()
 
 
 def test_a_grid_too_big_for_memory_is_refused_before_it_runs():

@@ -67,6 +67,18 @@ def test_shipped_demos_are_valid():
   assert (d.goal_mm > 0).any() and (d.goal_mm < 0).any()
 
 
+def test_recorded_goals_do_not_reuse_the_twins_uniforms():
+  """The goal stream is independent of the twin's: with one seed for both, goal i was drawn from
+  the twin's i-th uniform, which for i = 6 and 7 had set episode 0's friction and mass."""
+  cfg = EnvConfig(**RANDOMIZED)
+  d = demos.record_expert(cfg, episodes=8, seed=0)
+  u_goal = (np.abs(d.goal_mm) - cfg.goal_min_mm) / (cfg.goal_max_mm - cfg.goal_min_mm)
+  u_fric = (d.friction - 0.1) / 0.4
+  u_mass = (d.mass_g - 100.0) / 100.0
+  gaps = np.abs(u_goal[:, None] - np.concatenate([u_fric, u_mass])[None, :])
+  assert gaps.min() > 1e-5, np.unravel_index(gaps.argmin(), gaps.shape)
+
+
 def _good(tmp_path):
   d = demos.record_expert(EnvConfig(), episodes=2, seed=3)
   return d.to_arrays()
@@ -125,6 +137,34 @@ def test_validator_rejects_each_fault(tmp_path, mutate, msg):
   with pytest.raises(demos.DemoFileError, match=msg) as e:
     demos.load(path)
   assert str(path) in str(e.value)
+
+
+@pytest.mark.parametrize(
+  "obs_names, msg",
+  [
+    (None, "obs_names must be a list of strings, one per obs column, got None"),
+    (5, "obs_names must be a list of strings, one per obs column, got 5"),
+    ("abcd", "obs_names must be a list of strings, one per obs column, got 'abcd'"),
+    (["a", "b", 3, "d"], r"obs_names must be a list of strings, .*got \['a', 'b', 3, 'd'\]"),
+    (["a", "b", "c"], "metadata lists 3 obs_names but obs has 4 columns"),
+  ],
+  ids=["null", "number", "string", "non_string_item", "wrong_length"],
+)
+def test_validator_checks_obs_names(tmp_path, obs_names, msg):
+  a = _good(tmp_path)
+  meta = {**io.array_to_json(a["metadata"]), "obs_names": obs_names}
+  path = io.atomic_save_npz(tmp_path / "bad.npz", {**a, "metadata": io.json_to_array(meta)})
+  with pytest.raises(demos.DemoFileError, match=msg) as e:
+    demos.load(path)
+  assert str(e.value).startswith(f"demonstrations {path}: metadata") and "\n" not in str(e.value)
+  if obs_names is None:  # the command line: one line, exit 2, no traceback
+    r = subprocess.run(
+      [sys.executable, "-m", "regrasp_mjx.demos", "validate", str(path)],
+      capture_output=True,
+      text=True,
+    )
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines() == [f"error: {e.value}"], r.stderr
 
 
 def test_validator_rejects_files_that_are_not_demos(tmp_path):

@@ -111,6 +111,35 @@ def test_send_error_is_counted_not_raised():
     assert ep.counts["send_errors"] == 1 and isinstance(ep.last_send_error, OSError)
 
 
+def _remote_peer():
+  """A documentation address (TEST-NET, RFC 5737; nobody answers) this host has a route to."""
+  for host in ("192.0.2.1", "198.51.100.1", "203.0.113.1", "10.1.2.3"):
+    try:
+      local = link.local_address_for((host, 9))
+    except OSError:
+      continue
+    if not local.startswith("127."):
+      return (host, 9), local
+  pytest.skip("this host has no route off the loopback interface")
+
+
+def test_a_peer_on_another_host_gets_the_interface_that_reaches_it():
+  # deploy.run and teleop bind link.local_address_for(robot): a socket on 127.0.0.1 cannot
+  # send off the host (the OS refuses every datagram, EINVAL, which send only counts), so a
+  # controller bound there would never reach a robot on another machine.
+  from regrasp_mjx.deploy import run
+
+  peer, local = _remote_peer()
+  assert link.local_address_for(("127.0.0.1", 9)) == "127.0.0.1"
+  assert run.bind_address(peer, None, "--robot") == (local, 0)
+  assert run.bind_address(peer, "127.0.0.1:0", "--robot") == ("127.0.0.1", 0)
+  with link.UdpEndpoint(peer=peer) as on_loopback:
+    assert not on_loopback.send(p.Command(0.0))
+    assert on_loopback.counts["send_errors"] == 1
+  with link.UdpEndpoint(run.bind_address(peer, None, "--robot"), peer=peer) as ep:
+    assert ep.address[0] == local and ep.send(p.Command(0.0)) and ep.counts["send_errors"] == 0
+
+
 # --- Lossy channel ------------------------------------------------------------------------------
 
 

@@ -1,9 +1,10 @@
 """Coulomb friction from a real contact: stiction below the friction angle, sliding above it.
 
 Acceptance of the environment: for mu in {0.1, 0.3, 0.5} on the cuboid, held at atan(mu) - 0.05
-rad for 3 s the object moves < 1 mm; held at atan(mu) + 0.05 rad it slides > 50 mm within 3 s,
-with an acceleration within 10% of g (sin(theta) - mu cos(theta)). theta is the wrist angle the
-servo actually holds (a soft servo deflects by about 3 mrad under the object's load).
+rad for 3 s the object creeps less than CREEP_MJX_MM (MJX) or CREEP_C_MM (the C twin); held at
+atan(mu) + 0.05 rad it slides > 50 mm within 3 s, with an acceleration within ACCEL_REL of
+g (sin(theta) - mu cos(theta)). theta is the wrist angle the servo actually holds (a soft servo
+deflects by about 3 mrad under the object's load).
 """
 
 import numpy as np
@@ -17,6 +18,13 @@ MUS = (0.1, 0.3, 0.5)
 STEPS = 150  # 3 s at 50 Hz
 # Goals are put out of reach so that the grip never closes during these holds.
 FAR_MM = 1000.0
+# Bounds are the worst cases measured with these exact setups, plus a margin.
+# MJX crept 0.044, 0.214 and 0.204 mm at mu 0.1, 0.3 and 0.5; the C twin 0.044, 0.214 and
+# 0.360 mm, and 0.108 (box palm) and 0.168 mm (sim_dt 0.002) at mu 0.3.
+CREEP_MJX_MM = 0.3
+CREEP_C_MM = 0.5
+# The fitted accelerations were 0.3-1.8% below g (sin(theta) - mu cos(theta)) in both.
+ACCEL_REL = 0.03
 
 
 def _fit_acceleration(t, y_mm, wrist, mu):
@@ -32,13 +40,13 @@ def test_mjx_stiction_and_sliding(mjx_trajectories):
   t = np.arange(1, STEPS + 1) * 0.02
   for mu in MUS:
     y, _ = mjx_trajectories[f"hold_below_{mu}"]
-    assert np.abs(y).max() < 1.0, (
+    assert np.abs(y).max() < CREEP_MJX_MM, (
       f"mu {mu}: crept {np.abs(y).max():.3f} mm below the friction angle"
     )
     y, w = mjx_trajectories[f"hold_above_{mu}"]
     assert np.abs(y).max() > 50.0, f"mu {mu}: slid only {np.abs(y).max():.1f} mm above it"
     a, a_ref = _fit_acceleration(t, y, w, mu)
-    assert a == pytest.approx(a_ref, rel=0.10), f"mu {mu}: a {a:.3f} vs {a_ref:.3f}"
+    assert a == pytest.approx(a_ref, rel=ACCEL_REL), f"mu {mu}: a {a:.3f} vs {a_ref:.3f}"
 
 
 @pytest.mark.parametrize(
@@ -65,11 +73,11 @@ def test_c_twin_stiction_and_sliding(mu, palm, sim_dt):
       ws.append(sim.wrist_rad)
     ys, ws = np.array(ys), np.array(ws)
     if not slides:
-      assert np.abs(ys).max() < 1.0
+      assert np.abs(ys).max() < CREEP_C_MM, f"crept {np.abs(ys).max():.3f} mm"
     else:
       assert np.abs(ys).max() > 50.0
       a, a_ref = _fit_acceleration(np.arange(1, STEPS + 1) * 0.02, ys, ws, mu)
-      assert a == pytest.approx(a_ref, rel=0.10)
+      assert a == pytest.approx(a_ref, rel=ACCEL_REL), f"a {a:.3f} vs {a_ref:.3f}"
 
 
 def test_normal_force_follows_mass_times_g_cos_theta():

@@ -18,6 +18,7 @@ from configs import tiny
 
 from regrasp_mjx import checkpoint, run, training
 from regrasp_mjx.config import NetConfig, TrainConfig
+from regrasp_mjx.deploy.policy import load_policy
 
 
 def _rows(path):
@@ -78,10 +79,13 @@ def test_ppo_gaussian_head_trains_and_exports(tmp_path):
   cfg = tiny("ppo", epochs=1, net=NetConfig(policy_head="gaussian"))
   run.train(cfg, tmp_path, progress=False, log=lambda *_: None)
   row = _rows(tmp_path / "metrics.csv")[-1]
-  # Brax's entropy estimate of a tanh-Gaussian (it has no lower bound) and the KL are finite.
-  assert np.isfinite(float(row["ppo/entropy"])) and float(row["ppo/approx_kl"]) >= 0.0
-  from regrasp_mjx.deploy.policy import load_policy
-
+  # Brax's entropy estimate of a tanh-Gaussian (it has no lower bound) is finite; the KL
+  # estimate, (r - 1) - log r >= 0 per sample, is finite and above 0: the policy moved. (No upper
+  # bound: this first epoch's last minibatch measured 7.8e5 here, against 0.04 for the
+  # categorical head and 0.009 in the gaussian head's second epoch: the normalizer's early
+  # statistics, BENCHMARKS.md "PPO's learning rate at large batches", the gaussian head.)
+  kl = float(row["ppo/approx_kl"])
+  assert np.isfinite(float(row["ppo/entropy"])) and np.isfinite(kl) and kl > 0.0, kl
   pol = load_policy(tmp_path / "policy.npz")
   assert pol.act(np.zeros(4, np.float32)) in (0, 1, 2) and len(pol.metadata["actions"]) == 3
 
@@ -95,6 +99,26 @@ def test_resume_equals_uninterrupted(tmp_path):
   a, b = _rows(tmp_path / "a" / "metrics.csv"), _rows(tmp_path / "b" / "metrics.csv")
   keys = [k for k in a[0] if k not in ("wall_s", "train_s")]
   assert [[r[k] for k in keys] for r in a] == [[r[k] for k in keys] for r in b]
+  # Resuming the finished run trains nothing and keeps its result: the epoch count, and each
+  # seed's last evaluation (restored from the checkpoint's rows, not NaN) in result and export.
+  res = run.train(cfg, tmp_path / "b", resume=True, progress=False, log=lambda *_: None)
+  last = [float(r["eval/success"]) for r in b if r["epoch"] == "2"]
+  assert res.epochs == 2 and res.eval_success == last, (res.epochs, res.eval_success, last)
+  meta = load_policy(tmp_path / "b" / "policy_seed1.npz").metadata
+  assert (meta["epochs"], meta["eval_success"]) == (2, last[1])
+  assert len(_rows(tmp_path / "b" / "metrics.csv")) == len(b)
+
+
+def test_max_episodes_stop_evaluates_the_policy_it_exports(tmp_path):
+  # Evaluations every 5th epoch, but the episode limit stops the run after the first: the
+  # reported and exported success is that policy's, not the untrained one's (epoch 0).
+  cfg = tiny("gail", seeds=2, epochs=3, eval_every=5, max_episodes=1)
+  res = run.train(cfg, tmp_path, progress=False, log=lambda *_: None)
+  rows = _rows(tmp_path / "metrics.csv")
+  assert res.epochs == 1 and [r["epoch"] for r in rows] == ["0", "0", "1", "1"]
+  stopped = [float(r["eval/success"]) for r in rows if r["epoch"] == "1"]
+  assert res.eval_success == stopped
+  assert load_policy(tmp_path / "policy.npz").metadata["eval_success"] == stopped[0]
 
 
 def test_compile_fns_calls_meanwhile_once_and_returns_its_result(monkeypatch):
@@ -142,6 +166,16 @@ def test_corrupt_checkpoint_falls_back(tmp_path, capsys):
   ckpts[0].write_bytes(ckpts[0].read_bytes()[:100])
   with pytest.raises(checkpoint.CheckpointError, match="not a readable .npz"):
     checkpoint.load(ckpts[0], template)
+  # None loads: --resume starts again and sets the old ones aside, where save() would otherwise
+  # prune the new run's lower-numbered checkpoints as the oldest.
+  logged = []
+  run.train(cfg, tmp_path, resume=True, progress=False, log=logged.append)
+  assert any("2 unloadable checkpoint(s) moved to" in m for m in logged), logged
+  new = checkpoint.list_checkpoints(tmp_path / "checkpoints")
+  assert [p.name for p in new] == ["ckpt_000001.npz", "ckpt_000002.npz"]
+  assert checkpoint.load(new[-1], template)[1]["epoch"] == 2
+  aside = sorted(p.name for p in (tmp_path / "checkpoints" / "unloadable_0").iterdir())
+  assert aside == ["ckpt_000001.npz", "ckpt_000002.npz"]
 
 
 @pytest.mark.parametrize(
@@ -160,6 +194,11 @@ def test_corrupt_checkpoint_falls_back(tmp_path, capsys):
     (["--net.policy-head", "beta"], "unknown policy_head 'beta'; expected one of categorical"),
     (["--algo", "bc", "--net.policy-head", "gaussian"], "'gaussian' is for ppo and gail"),
     (["--resume", "nowhere"], "no config.json there"),
+    (["--resume", "r", "--seeds", "4"], "--seeds cannot change it (only --epochs can"),
+    (["--env.sim-dt", "0"], "--env.sim-dt: sim_dt must be a finite number > 0, got 0.0"),
+    (["--env.ctrl-dt", "inf"], "--env.ctrl-dt: ctrl_dt must be a finite number > 0, got inf"),
+    (["--gail.learning-rate", "nan"], "--gail.learning-rate: learning_rate must be a finite"),
+    (["--checkpoint-every-s", "nan"], "checkpoint_every_s must be a finite number >= 0, got nan"),
   ],
 )
 def test_bad_flags_fail_before_compiling(flags, msg):

@@ -8,7 +8,8 @@ through the endpoint's ``protocol.Receiver``, so drops are counted by reason.
 ``LossyChannel`` impairs a stream of datagrams in-process (loss, duplication, reordering,
 bit flips, truncation, delay) from a seeded ``numpy.random.Generator``, so a fault test is the
 same on every run. ``LossySocket`` puts one on an endpoint's send path over a real socket.
-Binds default to 127.0.0.1; nothing here opens a socket on another interface unless asked to.
+Binds default to 127.0.0.1; nothing here opens a socket on another interface unless asked to
+(``local_address_for`` names the one interface that reaches a given peer).
 """
 
 from __future__ import annotations
@@ -29,6 +30,19 @@ Address = tuple[str, int]
 LOOPBACK = "127.0.0.1"
 _RECV_BUFFER = 2048  # larger than any datagram we send, so oversized ones are seen as "long"
 _SOCKET_BUFFER = 1 << 20  # room for ~1000 queued datagrams between two drains
+
+
+def local_address_for(peer: Address) -> str:
+  """The local IPv4 address this host's routes use to reach ``peer`` (its host resolved):
+  127.0.0.1 for a loopback peer, else the one interface facing it, as a connected UDP socket
+  reports it (connect sends nothing). A socket bound to 127.0.0.1 cannot send to another host
+  (EINVAL), and 0.0.0.0 would listen on every interface; this binds the one that is needed.
+  OSError when no route leads to ``peer``."""
+  if peer[0].startswith("127."):
+    return LOOPBACK
+  with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+    probe.connect(peer)
+    return probe.getsockname()[0]
 
 
 class DatagramSocket(Protocol):
@@ -59,6 +73,7 @@ class UdpEndpoint:
     wrap: Callable[[socket.socket], DatagramSocket] | None = None,
     clock: Callable[[], float] = time.monotonic,
   ):
+    self.peer = None if peer is None else _resolve(peer)  # before the socket: nothing to leak
     self._raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
       self._raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _SOCKET_BUFFER)
@@ -68,7 +83,6 @@ class UdpEndpoint:
       self._raw.close()
       raise
     self._sock: DatagramSocket = self._raw if wrap is None else wrap(self._raw)
-    self.peer = None if peer is None else _resolve(peer)
     self._fixed_peer = peer is not None
     self.clock = clock
     self.receiver = receiver if receiver is not None else protocol.Receiver(clock=clock)

@@ -220,10 +220,14 @@ class NumpyPolicy:
         f"observation has shape {x.shape}; expected ({self.obs_dim},) or (B, {self.obs_dim}) "
         f"for {self.metadata.get('obs_names')}"
       )
-    # A sum is finite only if every element is (values near 1e308 aside), and costs one pass.
+    # A sum is finite only if every element is, and costs one pass (a control loop calls this
+    # every step); it also overflows for finite values near 1e308, so a non-finite sum is only
+    # a hint, settled element by element.
     if not math.isfinite(x.sum()):
-      bad = np.argwhere(~np.isfinite(x))[0].tolist()
-      raise ValueError(f"observation has a non-finite value at index {bad}: {x[tuple(bad)]}")
+      bad = np.argwhere(~np.isfinite(x))
+      if len(bad):
+        where = bad[0].tolist()
+        raise ValueError(f"observation has a non-finite value at index {where}: {x[tuple(where)]}")
     return x
 
   def _forward1(self, x: np.ndarray) -> np.ndarray:

@@ -45,8 +45,10 @@ Imports numpy, OpenCV and the standard library only.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -312,11 +314,17 @@ class ThreadedSource:
 
 
 def open_camera(
-  spec: str, *, clock: Callable[[], float] = time.monotonic, fps: float | None = None
+  spec: str,
+  *,
+  clock: Callable[[], float] = time.monotonic,
+  fps: float | None = None,
+  flag: str = "camera",
 ) -> UdpFrameSource | ThreadedSource:
-  """``udp:HOST:PORT`` (the simulated robot's stream) or any ``camera.open_source`` spec."""
+  """``udp:HOST:PORT`` (the simulated robot's stream) or any ``camera.open_source`` spec;
+  a bad or unresolvable address raises ValueError naming ``flag``."""
   if spec.startswith("udp:"):
-    return UdpFrameSource(parse_address(spec[4:]), clock=clock)
+    server = address_arg(spec[4:], flag)
+    return UdpFrameSource(server, clock=clock, bind=bind_address(server, None, flag))
   src = camera_lib.open_source(spec)
   return ThreadedSource(src, clock=clock, min_interval_s=1.0 / fps if fps else 0.0)
 
@@ -327,6 +335,46 @@ def parse_address(text: str) -> link.Address:
   if not sep or not host or not port.isdigit() or not 0 <= int(port) < 65536:
     raise ValueError(f"expected HOST:PORT, got {text!r}")
   return host, int(port)
+
+
+def resolve_address(addr: link.Address, what: str) -> link.Address:
+  """``addr`` with its host resolved to an IPv4 address, once, before any socket exists;
+  raises ValueError naming ``what`` (the flag) and the host it could not resolve."""
+  host, port = addr
+  try:
+    info = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+  except (OSError, UnicodeError) as e:  # gaierror; UnicodeError: a label over 63 characters
+    raise ValueError(f"{what}: cannot resolve host {host!r} ({_reason(e)})") from None
+  return info[0][4][0], int(info[0][4][1])
+
+
+def address_arg(text: str, flag: str) -> link.Address:
+  """A ``HOST:PORT`` flag's value, parsed and resolved; raises ValueError naming the flag."""
+  try:
+    addr = parse_address(text)
+  except ValueError as e:
+    raise ValueError(f"{flag}: {e}") from None
+  return resolve_address(addr, f"{flag} {text}")
+
+
+def bind_address(peer: link.Address, text: str | None, what: str) -> link.Address:
+  """Where a socket talking to ``peer`` binds: ``--bind`` HOST or HOST:PORT when given (port 0
+  when none), else the interface this host routes to ``peer`` by (127.0.0.1 for a loopback
+  peer), port 0. Raises ValueError naming the flag when it cannot be used."""
+  if text:
+    addr = parse_address(text) if ":" in text else (text, 0)
+    return resolve_address(addr, f"--bind {text}")
+  try:
+    return link.local_address_for(peer), 0
+  except OSError as e:
+    raise ValueError(
+      f"{what}: no route from this host to {peer[0]} ({_reason(e)}); give --bind ADDRESS"
+    ) from None
+
+
+def _reason(e: BaseException) -> str:
+  """An OS error's text without the ``[Errno N]`` prefix (it names nothing the user can act on)."""
+  return getattr(e, "strerror", None) or str(e)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -346,6 +394,23 @@ class MarkerSetup:
   kind: str = "aruco"
   marker_offset_mm: tuple[float, float, float] = (0.0, 55.0, 30.0)
   """Marker pattern centre relative to the object's reference point, palm axes."""
+
+  def __post_init__(self):
+    # A file is hand-edited JSON: a "50" or a null must be named here, not surface as a
+    # TypeError deep inside the estimator.
+    set_ = functools.partial(object.__setattr__, self)
+    set_("palm_from_camera", _numbers(self.palm_from_camera, "palm_from_camera", (4, 4)))
+    set_("marker_offset_mm", _numbers(self.marker_offset_mm, "marker_offset_mm", (3,)))
+    size = self.marker_size_mm
+    if not (_is_number(size) and math.isfinite(size) and size > 0):
+      raise ValueError(f"marker_size_mm must be a finite number > 0 (mm), got {size!r}")
+    set_("marker_size_mm", float(size))
+    mid = self.marker_id
+    if not (_is_number(mid) and math.isfinite(mid) and mid == int(mid) and mid >= 0):
+      raise ValueError(f"marker_id must be an integer >= 0, got {mid!r}")
+    set_("marker_id", int(mid))
+    if self.kind not in ("aruco", "qr"):
+      raise ValueError(f"kind must be 'aruco' or 'qr', got {self.kind!r}")
 
   def estimator(self, camera: CameraCalibration) -> MarkerEstimator:
     return MarkerEstimator(
@@ -377,13 +442,13 @@ class MarkerSetup:
       raise ValueError(f"{where}: {e}") from e
     if not isinstance(obj, dict) or obj.get("format") != MARKER_FORMAT:
       raise ValueError(f"{where}: not a {MARKER_FORMAT} file")
-    fields = {f.name for f in dataclasses.fields(cls)}
+    fields = dataclasses.fields(cls)
+    missing = [f.name for f in fields if f.default is dataclasses.MISSING and f.name not in obj]
+    if missing:
+      raise ValueError(f"{where}: missing field {', '.join(missing)}")
     try:
-      kw = {k: v for k, v in obj.items() if k in fields}
-      kw["palm_from_camera"] = tuple(tuple(float(x) for x in row) for row in kw["palm_from_camera"])
-      kw["marker_offset_mm"] = tuple(float(x) for x in kw.get("marker_offset_mm", (0, 55, 30)))
-      return cls(**kw)
-    except (KeyError, TypeError, ValueError) as e:
+      return cls(**{f.name: obj[f.name] for f in fields if f.name in obj})
+    except ValueError as e:  # __post_init__ names the field and what it expected
       raise ValueError(f"{where}: {e}") from e
 
   @classmethod
@@ -396,6 +461,29 @@ class MarkerSetup:
       kind=scene.marker_kind,
       marker_offset_mm=tuple(float(x) for x in scene.marker_offset_mm),
     )
+
+
+def _is_number(x: Any) -> bool:
+  """A JSON number: int or float, not a bool (JSON's true is no size) and not a string."""
+  return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool)
+
+
+def _numbers(value: Any, name: str, shape: tuple[int, ...]) -> tuple:
+  """``value`` as nested tuples of finite floats of ``shape``; raises ValueError naming it."""
+  items = value.tolist() if isinstance(value, np.ndarray) else value
+
+  def fits(v: Any, dims: tuple[int, ...]) -> bool:
+    if not dims:
+      return _is_number(v) and math.isfinite(v)
+    return isinstance(v, (list, tuple)) and len(v) == dims[0] and all(fits(x, dims[1:]) for x in v)
+
+  def floats(v: Any) -> Any:
+    return tuple(floats(x) for x in v) if isinstance(v, (list, tuple)) else float(v)
+
+  if not fits(items, shape):
+    size = " rows of ".join(str(n) for n in shape)
+    raise ValueError(f"{name} must be {size} finite numbers, got {value!r}")
+  return floats(items)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -511,19 +599,33 @@ class ControllerConfig:
   latency seen, so a constant latency then goes unseen (docs/PROTOCOL.md)."""
 
   def __post_init__(self):
-    for name in ("ctrl_dt_s", "max_rate_rad_s", "reset_timeout_s", "reset_retry_s"):
-      if not getattr(self, name) > 0:
-        raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-    if not 0 < self.hold_s < self.stop_s:
-      raise ValueError(f"need 0 < hold_s < stop_s, got {self.hold_s}, {self.stop_s}")
-    for name in ("grip_radius_mm", "grip_s", "approach_timeout_s", "return_tol_rad"):
-      if not getattr(self, name) > 0:
-        raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-    for name in ("kp", "kd", "ki", "i_limit_rad"):
-      if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
-        raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
-    if self.grip_lead_s < 0 or self.return_timeout_s < 0 or self.stop_linger_s < 0:
-      raise ValueError("grip_lead_s, return_timeout_s and stop_linger_s must be >= 0")
+    # Written as not (finite and ...): a NaN fails every comparison, so "x < 0" would pass it,
+    # and a NaN timeout is one that never expires.
+    positive = (
+      "ctrl_dt_s",
+      "max_rate_rad_s",
+      "hold_s",
+      "stop_s",
+      "grip_radius_mm",
+      "grip_s",
+      "approach_timeout_s",
+      "return_tol_rad",
+      "reset_timeout_s",
+      "reset_retry_s",
+    )
+    for name in positive:
+      v = getattr(self, name)
+      if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be finite and > 0, got {v}")
+    non_negative = ("kp", "kd", "ki", "i_limit_rad", "grip_lead_s", "return_timeout_s")
+    for name in (*non_negative, "stop_linger_s"):
+      v = getattr(self, name)
+      if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"{name} must be finite and >= 0, got {v}")
+    if not self.hold_s < self.stop_s:
+      raise ValueError(f"need hold_s < stop_s, got {self.hold_s}, {self.stop_s}")
+    if self.clock_offset_s is not None and not math.isfinite(self.clock_offset_s):
+      raise ValueError(f"clock_offset_s must be finite or None, got {self.clock_offset_s}")
     if self.grip_model not in GRIP_MODELS:
       raise ValueError(
         f"grip_model must be one of {', '.join(GRIP_MODELS)}, got {self.grip_model!r}"
@@ -1087,6 +1189,38 @@ def random_goals(n: int, seed: int, lo: float = 30.0, hi: float = 50.0) -> list[
   return [float(g) for g in side * rng.uniform(lo, hi, size=n)]
 
 
+SEED_STRIDE = 100003
+"""Trial i of a run with ``--seed S`` asks the robot for seed ``S * SEED_STRIDE + i`` (a u64)."""
+
+
+def clock_offset_arg(text: str) -> float | None:
+  """``--clock-offset-s``: a finite number of seconds, or ``auto`` (None: the receiver's
+  estimate). Checked while parsing, as a flag's error, before any file is read."""
+  if text == "auto":
+    return None
+  try:
+    v = float(text)
+  except ValueError:
+    v = math.nan
+  if not math.isfinite(v):
+    raise argparse.ArgumentTypeError(f"expected a finite number of seconds or 'auto', got {text!r}")
+  return v
+
+
+def goals_arg(text: str) -> list[float]:
+  """``--goals``: comma-separated finite goals within the rail, in mm."""
+  try:
+    goals = [float(g) for g in text.split(",")]
+  except ValueError:
+    raise ValueError(
+      f"--goals expects comma-separated numbers in mm (e.g. -40,35.5), got {text!r}"
+    ) from None
+  bad = [g for g in goals if not (math.isfinite(g) and abs(g) <= protocol.RAIL_LIMIT_MM)]
+  if bad:
+    raise ValueError(f"--goals must be finite and within ±{protocol.RAIL_LIMIT_MM} mm: {bad}")
+  return goals
+
+
 def _impairments(args) -> link.Impairments | None:
   imp = link.Impairments(
     loss=args.loss,
@@ -1113,6 +1247,11 @@ def build_parser() -> argparse.ArgumentParser:
   p = Parser(prog="python -m regrasp_mjx.deploy.run", description=__doc__.split("\n")[0])
   p.add_argument("--policy", required=True, help="exported policy .npz")
   p.add_argument("--robot", required=True, help="HOST:PORT of the robot (or simrobot)")
+  p.add_argument(
+    "--bind",
+    help="local HOST or HOST:PORT of the robot link (default: the interface that reaches "
+    "--robot, 127.0.0.1 for a robot on this host; port 0: any free one)",
+  )
   p.add_argument("--camera", required=True, help="udp:HOST:PORT or a camera.open_source spec")
   p.add_argument("--calibration", required=True, help="camera.json (intrinsics)")
   p.add_argument("--marker", help="marker setup JSON (default: the simulated robot's scene)")
@@ -1149,7 +1288,8 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--return-tol-rad", type=float, default=d.return_tol_rad)
   p.add_argument(
     "--clock-offset-s",
-    default="0",
+    type=clock_offset_arg,
+    default=0.0,
     help="controller minus robot clock, s: 0 on one host (default), 'auto' to estimate it",
   )
   p.add_argument("--realtime-factor", type=float, default=1.0, help="must match the robot's")
@@ -1166,7 +1306,22 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
   args = build_parser().parse_args(argv)
   cv2.setNumThreads(1)
+  # Everything that can fail on the user's input (files, flags, host names, sockets) happens in
+  # the try; what it opened is closed by `opened` whether the trials run or the input fails.
+  opened = contextlib.ExitStack()
   try:
+    if args.trials < 1:  # first: random_goals(-1) would fail with numpy's words, not ours
+      raise ValueError(f"--trials must be >= 1, got {args.trials}")
+    if not 0 <= args.seed <= ((1 << 64) - args.trials) // SEED_STRIDE:
+      raise ValueError(
+        f"--seed must be an integer in [0, {((1 << 64) - args.trials) // SEED_STRIDE}] (trial "
+        f"seeds --seed * {SEED_STRIDE} + i are u64), got {args.seed}"
+      )
+    if not (math.isfinite(args.camera_fps) and args.camera_fps > 0):
+      raise ValueError(f"--camera-fps must be finite and > 0, got {args.camera_fps}")
+    goals = goals_arg(args.goals) if args.goals else random_goals(args.trials, args.seed)
+    if len(goals) < args.trials:
+      raise ValueError(f"--goals lists {len(goals)} goals for {args.trials} trials")
     clock = ScaledClock(args.realtime_factor)
     for flag, out in (("--log", args.log), ("--summary", args.summary)):
       if out:
@@ -1181,7 +1336,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       from regrasp_mjx.deploy.synthetic import HandScene
 
       setup = MarkerSetup.from_scene(HandScene())
-    offset = None if args.clock_offset_s == "auto" else float(args.clock_offset_s)
+    offset = args.clock_offset_s
     cfg = ControllerConfig(
       ctrl_dt_s=float(policy.metadata["ctrl_dt_s"]),
       kp=args.kp,
@@ -1200,72 +1355,64 @@ def main(argv: Sequence[str] | None = None) -> int:
       return_tol_rad=args.return_tol_rad,
       clock_offset_s=offset,
     )
-    robot = parse_address(args.robot)
-    goals = (
-      [float(g) for g in args.goals.split(",")]
-      if args.goals
-      else random_goals(args.trials, args.seed)
-    )
-    if len(goals) < args.trials:
-      raise ValueError(f"--goals lists {len(goals)} goals for {args.trials} trials")
-    bad = [g for g in goals if not (math.isfinite(g) and abs(g) <= protocol.RAIL_LIMIT_MM)]
-    if bad:
-      raise ValueError(f"--goals must be finite and within ±{protocol.RAIL_LIMIT_MM} mm: {bad}")
-    if args.trials < 1:
-      raise ValueError(f"--trials must be >= 1, got {args.trials}")
+    robot = address_arg(args.robot, "--robot")
+    bind = bind_address(robot, args.bind, f"--robot {args.robot}")
     estimator = setup.estimator(calib)
     imp = _impairments(args)
-    cam = open_camera(args.camera, clock=clock, fps=args.camera_fps)
+    wrap = None if imp is None else (lambda s: link.LossySocket(s, imp, args.impair_seed, clock))
+    receiver = protocol.Receiver(
+      cfg.hold_s,
+      types=[protocol.MsgType.FEEDBACK, protocol.MsgType.ACK],
+      clock_offset_s=offset,
+      clock=clock,
+    )
+    ep = opened.enter_context(
+      link.UdpEndpoint(bind, peer=robot, receiver=receiver, wrap=wrap, clock=clock)
+    )
+    cam = open_camera(args.camera, clock=clock, fps=args.camera_fps, flag="--camera")
+    opened.callback(cam.close)
+    if isinstance(cam, UdpFrameSource) and offset is not None:
+      cam.clock_offset_s = offset
+    # Last: a run refused above leaves no empty log behind.
+    log = CsvLog(args.log) if args.log else None
+    if log is not None:
+      opened.callback(log.close)
+    summary = open(args.summary, "w") if args.summary else None  # noqa: SIM115
+    if summary is not None:
+      opened.callback(summary.close)
   except (ValueError, OSError) as e:
+    opened.close()
     print(f"error: {e}", file=sys.stderr)
     return 2
 
-  wrap = None if imp is None else (lambda s: link.LossySocket(s, imp, args.impair_seed, clock))
-  receiver = protocol.Receiver(
-    cfg.hold_s,
-    types=[protocol.MsgType.FEEDBACK, protocol.MsgType.ACK],
-    clock_offset_s=offset,
-    clock=clock,
-  )
-  log = CsvLog(args.log) if args.log else None
-  summary = open(args.summary, "w") if args.summary else None  # noqa: SIM115
-  if isinstance(cam, UdpFrameSource) and offset is not None:
-    cam.clock_offset_s = offset
   code = 0
-  try:
-    with link.UdpEndpoint(peer=robot, receiver=receiver, wrap=wrap, clock=clock) as ep:
-      ctrl = Controller(policy, ep, cam, estimator, cfg, clock=clock, log=log)
-      results = []
-      for i in range(args.trials):
-        s = ctrl.run_trial(goals[i], seed=args.seed * 100003 + i, trial=i)
-        results.append(s)
-        print(s.line(), flush=True)
-        if summary is not None:
-          summary.write(json.dumps(dataclasses.asdict(s)) + "\n")
-          summary.flush()
-        if log is not None:
-          log.flush()
-        if s.outcome == "no_reset":
-          print("error: the robot does not answer RESET", file=sys.stderr)
-          code = 4
-          break
-        if s.outcome == "stopped" and not args.reset_after_stop:
-          print(f"stopped ({s.stop_reason}); rerun or pass --reset-after-stop", file=sys.stderr)
-          code = 3
-          break
-      ok = sum(r.success for r in results)
-      print(
-        f"success {ok}/{len(results)}; commands sent {ctrl.counts['commands_sent']}, "
-        f"feedback accepted {ep.receiver.counts['accepted']}, dropped {ep.receiver.dropped}, "
-        f"overruns {ctrl.counts['overruns']}",
-        flush=True,
-      )
-  finally:
-    cam.close()
-    if log is not None:
-      log.close()
-    if summary is not None:
-      summary.close()
+  with opened:
+    ctrl = Controller(policy, ep, cam, estimator, cfg, clock=clock, log=log)
+    results = []
+    for i in range(args.trials):
+      s = ctrl.run_trial(goals[i], seed=args.seed * SEED_STRIDE + i, trial=i)
+      results.append(s)
+      print(s.line(), flush=True)
+      if summary is not None:
+        summary.write(json.dumps(dataclasses.asdict(s)) + "\n")
+        summary.flush()
+      if log is not None:
+        log.flush()
+      if s.outcome == "no_reset":
+        print("error: the robot does not answer RESET", file=sys.stderr)
+        code = 4
+        break
+      if s.outcome == "stopped" and not args.reset_after_stop:
+        print(f"stopped ({s.stop_reason}); rerun or pass --reset-after-stop", file=sys.stderr)
+        code = 3
+        break
+    ok = sum(r.success for r in results)
+    print(
+      f"success {ok}/{len(results)}; commands sent {ctrl.counts['commands_sent']}, "
+      f"feedback accepted {ep.receiver.counts['accepted']}, dropped {ep.receiver.dropped}, "
+      f"overruns {ctrl.counts['overruns']}",
+      flush=True,
+    )
   return code
 
 

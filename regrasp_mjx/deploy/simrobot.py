@@ -42,6 +42,7 @@ Imports numpy, OpenCV, mujoco and the standard library only.
 from __future__ import annotations
 
 import collections
+import contextlib
 import csv
 import dataclasses
 import math
@@ -97,15 +98,30 @@ class SimRobotConfig:
   one host; None: estimate it."""
 
   def __post_init__(self):
-    if not (self.camera_fps > 0 and self.camera_latency_s >= 0):
-      raise ValueError(
-        f"need camera_fps > 0 and camera_latency_s >= 0, got {self.camera_fps}, "
-        f"{self.camera_latency_s}"
-      )
+    # not (finite and ...): NaN passes every "x < 0" test, and a NaN noise_sigma would turn
+    # the noise off without a word (the renderer adds noise only when sigma > 0).
+    for name in ("camera_fps", "command_timeout_s", "command_max_age_s", "max_goal_mm"):
+      v = getattr(self, name)
+      if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be finite and > 0, got {v}")
+    for name in ("camera_latency_s", "noise_sigma", "blur_sigma_px", "max_object_mm"):
+      v = getattr(self, name)
+      if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"{name} must be finite and >= 0, got {v}")
     if not 1 <= self.jpeg_quality <= 100:
       raise ValueError(f"jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
-    if not (self.command_max_age_s > 0 and self.command_timeout_s > 0):
-      raise ValueError("command_max_age_s and command_timeout_s must be > 0")
+    if self.clock_offset_s is not None and not math.isfinite(self.clock_offset_s):
+      raise ValueError(f"clock_offset_s must be finite or None, got {self.clock_offset_s}")
+    self.env_config()  # the twin's part (object, ranges, latency), refused here, not later
+
+  def env_config(self) -> EnvConfig:
+    """The twin's EnvConfig (its __post_init__ checks the object, ranges and latency)."""
+    return EnvConfig(
+      object=self.object,
+      friction_range=self.friction_range,
+      mass_range_g=self.mass_range_g,
+      grip_latency_s=self.grip_latency_s,
+    )
 
 
 class Renderer:
@@ -197,12 +213,7 @@ class SimRobot:
   ):
     self.cfg = cfg
     self.clock = clock or run.ScaledClock(1.0)
-    self.env_cfg = EnvConfig(
-      object=cfg.object,
-      friction_range=cfg.friction_range,
-      mass_range_g=cfg.mass_range_g,
-      grip_latency_s=cfg.grip_latency_s,
-    )
+    self.env_cfg = cfg.env_config()
     self.sim = RegraspSim(self.env_cfg, seed)
     self.scene = scene or S.HandScene()
     self.camera = camera or S.realsense_like_camera()
@@ -225,9 +236,14 @@ class SimRobot:
     self._cam: socket.socket | None = None
     if camera_bind is not None:
       self._cam = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-      self._cam.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
-      self._cam.bind(camera_bind)
-      self._cam.setblocking(False)
+      try:
+        self._cam.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+        self._cam.bind(camera_bind)
+        self._cam.setblocking(False)
+      except OSError:  # the link is bound already: a failed constructor must not leak it
+        self._cam.close()
+        self.link.close()
+        raise
     self._frame_rng = np.random.default_rng(seed + 2)
     self.frame_loss = frame_loss
     self.on_trial = on_trial
@@ -530,6 +546,41 @@ def _range(text: str | None, flag: str = "range") -> tuple[float, float] | None:
   return parts[0], parts[1]
 
 
+def _check_flags(args) -> None:
+  """Raises ValueError naming the first flag whose value the robot cannot run with."""
+  for flag, port in (("--port", args.port), ("--camera-port", args.camera_port)):
+    if not 0 <= port < 65536:
+      raise ValueError(f"{flag} must be in [0, 65535], got {port}")
+  if not 0 <= args.frame_loss <= 1:
+    raise ValueError(f"--frame-loss must be a probability in [0, 1], got {args.frame_loss}")
+  for flag, v, low in (
+    ("--camera-fps", args.camera_fps, ">"),
+    ("--command-timeout-s", args.command_timeout_s, ">"),
+    ("--camera-latency-ms", args.camera_latency_ms, ">="),
+    ("--noise-sigma", args.noise_sigma, ">="),
+  ):
+    if not (math.isfinite(v) and (v > 0 if low == ">" else v >= 0)):
+      raise ValueError(f"{flag} must be a finite number {low} 0, got {v}")
+  if not 1 <= args.jpeg_quality <= 100:
+    raise ValueError(f"--jpeg-quality must be in [1, 100], got {args.jpeg_quality}")
+  if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s >= 0):
+    raise ValueError(
+      f"--duration-s must be a finite number >= 0 (leave it out to serve until SIGINT), "
+      f"got {args.duration_s}"
+    )
+  EnvConfig(object=args.object)  # an unknown object is named here, not in a traceback
+  # Each flag the twin's EnvConfig checks, alone, so its error names the flag.
+  for flag, text, field in (
+    ("--friction", args.friction, {"friction_range": _range(args.friction, "--friction")}),
+    ("--mass-g", args.mass_g, {"mass_range_g": _range(args.mass_g, "--mass-g")}),
+    ("--grip-latency-s", args.grip_latency_s, {"grip_latency_s": args.grip_latency_s}),
+  ):
+    try:
+      EnvConfig(object=args.object, **field)
+    except ValueError as e:
+      raise ValueError(f"{flag} {text}: {e}") from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
   from regrasp_mjx.cmdline import Parser  # usage errors as one line
 
@@ -555,13 +606,16 @@ def main(argv: Sequence[str] | None = None) -> int:
   run.add_impairment_args(p)
   args = p.parse_args(argv)
   cv2.setNumThreads(1)
+  log_f = writer = None  # the trial log, opened once the robot is bound
+  opened = contextlib.ExitStack()  # closed on a refusal, or after serving
+
+  def on_trial(tr: TrialTruth) -> None:
+    if writer is not None:
+      writer.writerow(dataclasses.asdict(tr))
+      log_f.flush()
+
   try:
-    EnvConfig(object=args.object)  # an unknown object is named here, not in a traceback
-    for flag, port in (("--port", args.port), ("--camera-port", args.camera_port)):
-      if not 0 <= port < 65536:
-        raise ValueError(f"{flag} must be in [0, 65535], got {port}")
-    if not 0 <= args.frame_loss <= 1:
-      raise ValueError(f"--frame-loss must be a probability in [0, 1], got {args.frame_loss}")
+    _check_flags(args)
     if args.trial_log:
       cmdline.check_output(args.trial_log, "--trial-log", "a CSV file")
     if args.write_setup:
@@ -579,31 +633,35 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     clock = run.ScaledClock(args.realtime_factor)
     imp = run._impairments(args)
-  except ValueError as e:
+    # "" is the wildcard address to bind() but no name getaddrinfo knows.
+    host = run.resolve_address((args.host, 0), f"--host {args.host}")[0] if args.host else ""
+    try:
+      robot = opened.enter_context(
+        SimRobot(
+          cfg,
+          bind=(host, args.port),
+          camera_bind=(host, args.camera_port),
+          clock=clock,
+          seed=args.seed,
+          impairments=imp,
+          frame_loss=args.frame_loss,
+          on_trial=on_trial,
+        )
+      )
+    except OSError as e:  # EADDRNOTAVAIL (not this host's address), EADDRINUSE (a taken port)
+      raise ValueError(
+        f"--host {args.host} --port {args.port} --camera-port {args.camera_port}: cannot bind "
+        f"({run._reason(e)})"
+      ) from None
+    if args.trial_log:  # opened last: a run refused above leaves no empty log behind
+      log_f = opened.enter_context(open(args.trial_log, "w", newline=""))
+      writer = csv.DictWriter(log_f, TRUTH_COLUMNS)
+      writer.writeheader()
+  except (ValueError, OSError) as e:
+    opened.close()
     print(f"error: {e}", file=sys.stderr)
     return 2
-  log_f = open(args.trial_log, "w", newline="") if args.trial_log else None  # noqa: SIM115
-  writer = None
-  if log_f is not None:
-    writer = csv.DictWriter(log_f, TRUTH_COLUMNS)
-    writer.writeheader()
-
-  def on_trial(tr: TrialTruth) -> None:
-    if writer is not None:
-      writer.writerow(dataclasses.asdict(tr))
-      log_f.flush()
-
-  robot = SimRobot(
-    cfg,
-    bind=(args.host, args.port),
-    camera_bind=(args.host, args.camera_port),
-    clock=clock,
-    seed=args.seed,
-    impairments=imp,
-    frame_loss=args.frame_loss,
-    on_trial=on_trial,
-  )
-  with robot:
+  with opened:
     if args.write_setup:
       write_setup(args.write_setup, robot)
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -619,8 +677,6 @@ def main(argv: Sequence[str] | None = None) -> int:
       + f"; link {robot.link.counts}",
       flush=True,
     )
-  if log_f is not None:
-    log_f.close()
   return 0
 
 

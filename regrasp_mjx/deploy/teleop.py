@@ -64,8 +64,12 @@ Source = Callable[[float], "tuple[float, float] | None"]
 
 def sweep_source(amplitude_rad: float = 0.4, period_s: float = 4.0, cycles: float = 1.0) -> Source:
   """A triangle sweep 0 -> +A -> -A -> 0 per period, ``cycles`` times, grip open."""
-  if not (0 < amplitude_rad <= protocol.WRIST_LIMIT_RAD and period_s > 0 and cycles > 0):
-    raise ValueError(f"need 0 < amplitude <= 0.88 and period, cycles > 0, got {amplitude_rad}")
+  finite = math.isfinite(period_s) and math.isfinite(cycles)  # an infinite sweep never ends
+  if not (0 < amplitude_rad <= protocol.WRIST_LIMIT_RAD and finite and period_s > 0 and cycles > 0):
+    raise ValueError(
+      f"need 0 < amplitude <= 0.88 and finite period, cycles > 0, got {amplitude_rad}, "
+      f"{period_s}, {cycles}"
+    )
 
   def source(t: float) -> tuple[float, float] | None:
     if t > cycles * period_s:
@@ -117,6 +121,11 @@ class KeyboardSource:
   """Keys from ``stream`` (stdin), one per call; a Source. See the module docstring."""
 
   def __init__(self, stream: IO[str] | None = None, step_rad: float = 0.01):
+    # A NaN step would make every target NaN, each refused by stream_glove without a word.
+    if not (math.isfinite(step_rad) and 0 < step_rad <= protocol.WRIST_LIMIT_RAD):
+      raise ValueError(
+        f"step_rad must be finite and in (0, {protocol.WRIST_LIMIT_RAD}] rad, got {step_rad}"
+      )
     self.stream = stream if stream is not None else sys.stdin
     self.step_rad = step_rad
     self.target, self.grip = 0.0, 0.0
@@ -181,8 +190,8 @@ def stream_glove(
   ``duration_s``); non-finite targets are never sent (counted ``refused``), finite ones are
   clipped to the protocol's ranges. Returns counts: sent, refused, feedback."""
   clock = clock or run.ScaledClock(1.0)
-  if not rate_hz > 0:
-    raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+  if not (math.isfinite(rate_hz) and rate_hz > 0):  # an infinite rate sends without pause
+    raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz}")
   counts = {"sent": 0, "refused": 0, "feedback": 0}
   t0 = clock()
   n = 0
@@ -402,13 +411,21 @@ def main(argv: Sequence[str] | None = None) -> int:
   args = p.parse_args(argv)
   try:
     clock = run.ScaledClock(args.realtime_factor)
+    _check_flags(args)
     if args.cmd == "record":
       from regrasp_mjx.config import EnvConfig
 
       cmdline.check_output(args.out, "--out", "a demonstrations .npz")
 
       cfg = EnvConfig(object=args.object, obs_velocities=args.obs_velocities)
-      with Recorder(cfg, bind=(args.host, args.port), seed=args.seed, clock=clock) as rec:
+      host = run.resolve_address((args.host, 0), f"--host {args.host}")[0] if args.host else ""
+      try:
+        rec = Recorder(cfg, bind=(host, args.port), seed=args.seed, clock=clock)
+      except OSError as e:  # EADDRNOTAVAIL (not this host's address), EADDRINUSE (a taken port)
+        raise ValueError(
+          f"--host {args.host} --port {args.port}: cannot bind ({run._reason(e)})"
+        ) from None
+      with rec:
         host, port = rec.address
         print(f"teleop record: listening {host}:{port}", flush=True)
 
@@ -427,11 +444,12 @@ def main(argv: Sequence[str] | None = None) -> int:
       save_demos(args.out, eps, cfg)
       print(f"wrote {args.out}: {len(eps)} episodes, {sum(len(e['actions']) for e in eps)} steps")
       return 0
-    robot = run.parse_address(args.robot)
+    robot = run.address_arg(args.robot, "--robot")
     source = KeyboardSource(step_rad=args.step_rad) if args.cmd == "keyboard" else None
     src = source if source is not None else _open_source(args.source, args)
     try:
-      with link.UdpEndpoint(peer=robot, clock=clock) as ep:
+      bind = run.bind_address(robot, None, f"--robot {args.robot}")
+      with link.UdpEndpoint(bind, peer=robot, clock=clock) as ep:
         counts = stream_glove(
           ep, src, rate_hz=args.rate_hz, duration_s=args.duration_s, clock=clock
         )
@@ -445,6 +463,27 @@ def main(argv: Sequence[str] | None = None) -> int:
   except (ValueError, OSError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
+
+
+def _check_flags(args) -> None:
+  """Raises ValueError naming the first flag of the subcommand whose value cannot work."""
+  if args.cmd == "record":
+    if not 0 <= args.port < 65536:
+      raise ValueError(f"--port must be in [0, 65535], got {args.port}")
+    if args.episodes < 1:
+      raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if not (math.isfinite(args.timeout_s) and args.timeout_s > 0):
+      raise ValueError(f"--timeout-s must be finite and > 0, got {args.timeout_s}")
+    return
+  if not (math.isfinite(args.rate_hz) and args.rate_hz > 0):
+    raise ValueError(f"--rate-hz must be finite and > 0, got {args.rate_hz}")
+  d = args.duration_s
+  if d is not None and not (math.isfinite(d) and d >= 0):
+    raise ValueError(f"--duration-s must be finite and >= 0 (leave it out: no limit), got {d}")
+  if args.cmd == "keyboard":
+    lim = protocol.WRIST_LIMIT_RAD
+    if not (math.isfinite(args.step_rad) and 0 < args.step_rad <= lim):
+      raise ValueError(f"--step-rad must be finite and in (0, {lim}] rad, got {args.step_rad}")
 
 
 if __name__ == "__main__":
