@@ -165,8 +165,12 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
       )
       for v in ("inf", "nan", "foo")
     ],
-    (deploy_with(return_timeout_s="nan"), "return_timeout_s must be finite and >= 0, got nan"),
-    (deploy_with(grip_lead_s="nan"), "grip_lead_s must be finite and >= 0, got nan"),
+    (
+      deploy_with(return_timeout_s="nan"),
+      "--return-timeout-s: return_timeout_s must be finite and >= 0, got nan",
+    ),
+    (deploy_with(grip_lead_s="nan"), "--grip-lead-s: grip_lead_s must be finite and >= 0, got nan"),
+    (deploy_with(i_limit="-1"), "--i-limit: i_limit_rad must be finite and >= 0, got -1.0"),
     (deploy_with(robot=nohost + ":5"), f"--robot {nohost}:5: cannot resolve host '{nohost}'"),
     (deploy_with(robot="nocolon"), "--robot: expected HOST:PORT, got 'nocolon'"),
     (deploy_with(camera=f"udp:{nohost}:9"), f"--camera {nohost}:9: cannot resolve host"),

@@ -57,10 +57,14 @@ def test_disc_loss_hand_computed():
   # Expert logit log 3 (D = 0.75): -log 0.75 = 0.28768; policy logit 0 (D = 0.5): -log 0.5.
   loss = losses.disc_loss(jnp.array([np.log(3.0)]), jnp.array([0.0]))
   assert float(loss) == pytest.approx(-np.log(0.75) - np.log(0.5), rel=1e-6)
-  # With absorbing shares 0.5 / 0.25 and absorbing logit 0 (D = 0.5, both losses log 2):
-  # expert 0.5 * 0.28768 + 0.5 * 0.69315; policy 0.75 * 0.69315 + 0.25 * 0.69315.
-  loss = losses.disc_loss(jnp.array([np.log(3.0)]), jnp.array([0.0]), 0.0, 0.0, 0.5, 0.25)
-  assert float(loss) == pytest.approx(0.5 * 0.287682 + 0.5 * 0.693147 + 0.693147, rel=1e-5)
+  # Absorbing shares 0.5 (expert) / 0.25 (policy), policy logit -log 3 (D = 0.25: -log 0.75
+  # with label 0) and absorbing logit log 3 on both sides (D = 0.75): the expert's absorbing
+  # term has label 1, -log 0.75 = 0.28768, the policy's label 0, -log 0.25 = 1.38629.
+  # expert 0.5 * 0.28768 + 0.5 * 0.28768; policy 0.75 * 0.28768 + 0.25 * 1.38629: 0.85002.
+  # Flipped absorbing labels, or the two shares swapped, give 1.12473: an error shows.
+  log3 = np.log(3.0)
+  loss = losses.disc_loss(jnp.array([log3]), jnp.array([-log3]), log3, log3, 0.5, 0.25)
+  assert float(loss) == pytest.approx(0.287682 + 0.75 * 0.287682 + 0.25 * 1.386294, rel=1e-5)
 
 
 def test_bc_loss_hand_computed():

@@ -1337,24 +1337,37 @@ def main(argv: Sequence[str] | None = None) -> int:
 
       setup = MarkerSetup.from_scene(HandScene())
     offset = args.clock_offset_s
-    cfg = ControllerConfig(
-      ctrl_dt_s=float(policy.metadata["ctrl_dt_s"]),
-      kp=args.kp,
-      kd=args.kd,
-      ki=args.ki,
-      i_limit_rad=args.i_limit,
-      max_rate_rad_s=args.max_rate,
-      hold_s=args.hold_s,
-      stop_s=args.stop_s,
-      grip_lead_s=args.grip_lead_s,
-      grip_model=args.grip_model,
-      fit_frames=args.fit_frames,
-      grip_s=args.grip_s,
-      approach_timeout_s=args.approach_timeout_s,
-      return_timeout_s=args.return_timeout_s,
-      return_tol_rad=args.return_tol_rad,
-      clock_offset_s=offset,
-    )
+    flags = {  # ControllerConfig field -> the flag that sets it
+      "i_limit_rad": "--i-limit",
+      "max_rate_rad_s": "--max-rate",
+      **{
+        f: "--" + f.replace("_", "-")
+        for f in ("kp", "kd", "ki", "hold_s", "stop_s", "grip_lead_s", "grip_model")
+        + ("fit_frames", "grip_s", "approach_timeout_s", "return_timeout_s", "return_tol_rad")
+      },
+    }
+    try:
+      cfg = ControllerConfig(
+        ctrl_dt_s=float(policy.metadata["ctrl_dt_s"]),
+        kp=args.kp,
+        kd=args.kd,
+        ki=args.ki,
+        i_limit_rad=args.i_limit,
+        max_rate_rad_s=args.max_rate,
+        hold_s=args.hold_s,
+        stop_s=args.stop_s,
+        grip_lead_s=args.grip_lead_s,
+        grip_model=args.grip_model,
+        fit_frames=args.fit_frames,
+        grip_s=args.grip_s,
+        approach_timeout_s=args.approach_timeout_s,
+        return_timeout_s=args.return_timeout_s,
+        return_tol_rad=args.return_tol_rad,
+        clock_offset_s=offset,
+      )
+    except ValueError as e:  # its message starts with the field; lead with the flag
+      field = str(e).split(" ", 1)[0]
+      raise ValueError(f"{flags[field]}: {e}" if field in flags else str(e)) from None
     robot = address_arg(args.robot, "--robot")
     bind = bind_address(robot, args.bind, f"--robot {args.robot}")
     estimator = setup.estimator(calib)
