@@ -181,6 +181,16 @@ class EnvConfig:
     return names
 
   @property
+  def obs_resolution(self) -> tuple[float, ...]:
+    """The smallest change of each observation that matters, in obs_names' units: one wrist
+    step, 1 mm (a tenth of the grip radius); with obs_velocities 10 mm/s and one wrist step per
+    control step. NetConfig.obs_std_floor keeps the normalizer's std at least these."""
+    res = (self.wrist_step_rad, 1.0, 1.0, 1.0)
+    if self.obs_velocities:
+      res += (10.0, self.wrist_step_rad / self.ctrl_dt)
+    return res
+
+  @property
   def friction_bounds(self) -> tuple[float, float]:
     """The friction range in force, the nominal value when none is set."""
     mu = assets.OBJECTS[self.object].friction
@@ -246,6 +256,14 @@ class NetConfig:
   about 40 mm, the goals' range (BENCHMARKS.md, "The observation clip"). GAIL's and
   BC's start from the demonstrations, whose positions span the rail; GAIL's GPU figures were
   measured with the clip of 10."""
+
+  obs_std_floor: bool = False
+  """True: the running normalizer's std is kept at least each observation's resolution
+  (EnvConfig.obs_resolution: one wrist step, 1 mm), so a quantity that has hardly varied yet
+  (the object's position before anything slid: 0.004 mm after PPO's first rollout on the cpu
+  preset) is not divided by almost nothing once it moves. False (the default, as Brax's
+  normalizer): the std alone, floored at 1e-6. Not a default: on the CPU it did not help PPO
+  learn (BENCHMARKS.md, the gaussian head's paragraph)."""
 
   def __post_init__(self):
     for name in ("policy_hidden", "value_hidden", "disc_hidden"):

@@ -158,6 +158,14 @@ def init_normalizer(obs_size: int) -> running_statistics.RunningStatisticsState:
   return running_statistics.init_state(jax.ShapeDtypeStruct((obs_size,), jnp.float32))
 
 
+def update_normalizer(norm, obs: jax.Array, floor: jax.Array | None = None):
+  """The running statistics updated with ``obs`` [..., obs_size]; with ``floor`` [obs_size]
+  (NetConfig.obs_std_floor) their std is at least it. Each update recomputes the std from the
+  summed variance, so the floor bounds what normalizes without biasing what is tracked."""
+  norm = running_statistics.update(norm, obs)
+  return norm if floor is None else norm.replace(std=jnp.maximum(norm.std, floor))
+
+
 def normalize(nets: Networks, norm, obs: jax.Array) -> jax.Array:
   """(obs - mean) / std, clipped to +-obs_clip when obs_clip > 0."""
   return running_statistics.normalize(obs, norm, max_abs_value=nets.obs_clip or None)

@@ -13,6 +13,7 @@ program, and the environment axis can be sharded over local devices (``shard_bat
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -110,6 +111,8 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
   lr = cfg.bc.learning_rate if cfg.algo == "bc" else pcfg.learning_rate
   optimizer = optax.chain(optax.clip_by_global_norm(pcfg.max_grad_norm), optax.adam(lr))
   disc_optimizer = optax.adam(gcfg.learning_rate)
+  std_floor = jnp.asarray(cfg.env.obs_resolution, jnp.float32) if cfg.net.obs_std_floor else None
+  update_normalizer = functools.partial(nets_lib.update_normalizer, floor=std_floor)
 
   def env_reset(key):
     return env.reset(key)
@@ -125,7 +128,7 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     if use_demos:
       # The normalizer starts from the demonstrations, so that D and the first rollouts see the
       # same scale; it then tracks the policy's own observations (not for BC, which never acts).
-      normalizer = running_statistics.update(normalizer, expert_obs)
+      normalizer = update_normalizer(normalizer, expert_obs)
     env_state = jax.vmap(env_reset)(jax.random.split(k_env, cfg.num_envs))
     zero = jnp.zeros(())
     return TrainState(
@@ -307,7 +310,7 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
       metrics.update(m)
       # The normalizer follows the policy's observations after the update, so the ratios of
       # this update were computed under the normalizer the rollout used.
-      ts = ts.replace(normalizer=running_statistics.update(ts.normalizer, traj.obs))
+      ts = ts.replace(normalizer=update_normalizer(ts.normalizer, traj.obs))
     ended = traj.done.sum()
     metrics.update(
       {

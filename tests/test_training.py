@@ -17,7 +17,7 @@ import pytest
 from configs import tiny
 
 from regrasp_mjx import checkpoint, run, training
-from regrasp_mjx.config import NetConfig, TrainConfig
+from regrasp_mjx.config import EnvConfig, NetConfig, TrainConfig
 from regrasp_mjx.deploy.policy import load_policy
 
 
@@ -208,6 +208,25 @@ def test_bad_flags_fail_before_compiling(flags, msg):
   assert r.returncode == 2, r.stderr
   assert r.stderr.strip().splitlines() == [f"error: {msg}"] or msg in r.stderr.strip()
   assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_normalizer_std_floor_bounds_what_normalizes_not_what_is_tracked():
+  from regrasp_mjx import networks
+
+  res = jnp.asarray(EnvConfig().obs_resolution)  # 0.01 rad, 1 mm, 1 mm, 1 mm
+  still = jnp.tile(jnp.array([0.0, 0.5, 40.0, 39.5]), (64, 1))  # nothing has moved yet
+  still = still.at[:, 2].set(jnp.linspace(-50.0, 50.0, 64))  # the goals vary
+  norm = networks.update_normalizer(networks.init_normalizer(4), still, res)
+  np.testing.assert_allclose(np.asarray(norm.std)[[0, 1, 3]], [0.01, 1.0, 1.0])
+  assert float(norm.std[2]) > 25.0  # a spread quantity keeps its own std
+  assert float(networks.update_normalizer(networks.init_normalizer(4), still).std[1]) < 1e-3
+  # The next update recomputes the std from the tracked variance (not from the floored std).
+  moved = still.at[:, 1].set(jnp.linspace(-100.0, 100.0, 64))
+  a = networks.update_normalizer(norm, moved, res)
+  b = networks.update_normalizer(
+    networks.update_normalizer(networks.init_normalizer(4), still), moved
+  )
+  np.testing.assert_allclose(np.asarray(a.std)[1], np.asarray(b.std)[1], rtol=1e-6)
 
 
 def test_obs_clip_defaults_per_algorithm():

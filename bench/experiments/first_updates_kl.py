@@ -8,6 +8,7 @@ paragraph) gives what it showed on the 2-core CPU.
 
   python bench/experiments/first_updates_kl.py cpu gaussian
   python bench/experiments/first_updates_kl.py cpu categorical --updates 4
+  python bench/experiments/first_updates_kl.py cpu gaussian --std-floor
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ def main() -> None:
   p.add_argument("head", choices=("categorical", "gaussian"))
   p.add_argument("--updates", type=int, default=4, help="updates to run (default 4)")
   p.add_argument("--tilt-shaping", type=float, default=2000.0, help="K (default 2000)")
+  p.add_argument("--std-floor", action="store_true", help="NetConfig.obs_std_floor on")
   args = p.parse_args()
 
   from regrasp_mjx import cmdline
@@ -37,13 +39,16 @@ def main() -> None:
   cfg = dataclasses.replace(
     cfg,
     updates_per_epoch=1,
-    net=dataclasses.replace(cfg.net, policy_head=args.head),
+    net=dataclasses.replace(cfg.net, policy_head=args.head, obs_std_floor=args.std_floor),
     env=dataclasses.replace(cfg.env, tilt_shaping=args.tilt_shaping),
   )
   trainer = training.make_trainer(cfg)
   ts = training.jit_init(trainer)(training.seed_keys(cfg))
   epoch = jax.jit(training.over_seeds(trainer.epoch, cfg.seeds, cfg.num_envs))
-  print(f"{args.preset} preset PPO, {args.head} head, {cfg.num_envs} envs x {cfg.unroll_length}")
+  print(
+    f"{args.preset} preset PPO, {args.head} head, {cfg.num_envs} envs x {cfg.unroll_length}, "
+    f"obs_std_floor {args.std_floor}"
+  )
   print("update  approx_kl  entropy  normalizer std (wrist rad, object mm, goal mm, distance mm)")
   for u in range(1, args.updates + 1):
     ts, m = jax.device_get(epoch(ts))
