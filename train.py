@@ -69,8 +69,6 @@ def parse(argv=None):
 
 
 def build_config(args) -> TrainConfig:
-  import dataclasses
-
   ov = cli.overrides(args)
   if args.algo:
     ov.setdefault("top", {})["algo"] = args.algo
@@ -82,12 +80,7 @@ def build_config(args) -> TrainConfig:
   if args.mass:
     env_ov["mass_range_g"] = tuple(args.mass)
   cfg = PRESETS[args.preset or "cpu"](**({"algo": args.algo} if args.algo else {}))
-  try:
-    env = dataclasses.replace(cfg.env, **env_ov) if env_ov else cfg.env
-  except ValueError as e:
-    raise ValueError(cli.flag_error("env", e)) from e
-  ov.pop("env", None)
-  return cli.apply(dataclasses.replace(cfg, env=env), ov)
+  return cli.apply(cfg, ov)  # each section's check, its message led by the flag
 
 
 def _config_flags_given(args) -> set[str]:

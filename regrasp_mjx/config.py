@@ -42,9 +42,10 @@ class EnvConfig:
   box-box contacts: same friction physics; with 2 ms steps, a third of the default's H100
   throughput, BENCHMARKS.md)."""
   episode_steps: int = 150
-  """Control steps before an episode is truncated (3 s at 50 Hz; the scripted expert needs at
-  most 93-98 in the paper's definition and 118-123 with success_after_grip's settle phase, the
-  hammer near friction 0.5: C twin, 100 episodes per object, mu 0.1-0.5, 100-200 g, seeds 0-2)."""
+  """Control steps before an episode is truncated (3 s at 50 Hz; the scripted expert's longest
+  episode, always the hammer's, was 95-98 steps in the paper's definition and 120-123 with
+  success_after_grip's settle phase: C twin, 100 episodes per object and seed, seeds 0-2, mu
+  0.1-0.5, 100-200 g, ``python bench/experiments/expert_episode_lengths.py``)."""
   wrist_step_rad: float = 0.01
   """Wrist-target increment of actions 1 (+) and 2 (-), the paper's 0.01 rad."""
   wrist_limit_rad: float = 0.88

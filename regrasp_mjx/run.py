@@ -186,10 +186,9 @@ def _scalar_rows(epoch: int, metrics: dict[str, np.ndarray], seeds: int, extra: 
 def _last_eval(rows: list[dict], seeds: int) -> list[float]:
   """Each seed's latest evaluation success in ``rows`` (NaN where it has none)."""
   last = [math.nan] * seeds
-  for r in rows:
-    v = r.get("eval/success")
-    if v is not None and v == v and r["seed"] < seeds:
-      last[r["seed"]] = float(v)
+  for r in rows:  # oldest first
+    if not math.isnan(r.get("eval/success", math.nan)):
+      last[r["seed"]] = float(r["eval/success"])
   return last
 
 
@@ -379,9 +378,7 @@ def train(
       if time_to_target is None and reached:
         time_to_target, steps_to_target = train_s, float(np.mean(m["env_steps"]))
       stop = reached or out_of_episodes
-      if (
-        stop or epoch + 1 == cfg.epochs or time.perf_counter() - last_save >= cfg.checkpoint_every_s
-      ):
+      if stop or done == cfg.epochs or time.perf_counter() - last_save >= cfg.checkpoint_every_s:
         try:
           checkpoint.save(
             ckpt_dir, epoch + 1, ts, {"train_s": train_s, "rows": rows, "config": cfg.to_dict()}

@@ -365,8 +365,6 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     return ts, {**sums, **means, "env_steps": ts.env_steps, "episodes": ts.episodes}
 
   # ----------------------------------------------------------------------------------- evaluate
-  # The training environment: evaluation sees its observation noise and delay too.
-  eval_env = env
   horizon = cfg.env.episode_steps
 
   def evaluate(ts: TrainState, key):
@@ -379,7 +377,8 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
       nets_lib.policy_logits(nets, ts.policy_params, nets_lib.normalize(nets, ts.normalizer, obs)),
       -1,
     ).astype(jnp.int32)
-    state = jax.vmap(eval_env.reset)(jax.random.split(key, cfg.eval_envs))
+    # The training environment: evaluation sees its observation noise and delay too.
+    state = jax.vmap(env.reset)(jax.random.split(key, cfg.eval_envs))
     z = jnp.zeros((cfg.eval_envs,))
     carry = (state, jnp.zeros((cfg.eval_envs,), bool), z, z, z, jnp.int32(0))
 
@@ -388,7 +387,7 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
 
     def body(c):
       s, done, win, drop, dist, t = c
-      s2 = jax.vmap(eval_env.step)(s, policy(s.obs))
+      s2 = jax.vmap(env.step)(s, policy(s.obs))
       first = (~done) & (s2.done > 0)
       win = jnp.where(first, s2.metrics["success"], win)
       drop = jnp.where(first, s2.metrics["dropped"], drop)

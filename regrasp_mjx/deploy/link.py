@@ -33,13 +33,11 @@ _SOCKET_BUFFER = 1 << 20  # room for ~1000 queued datagrams between two drains
 
 
 def local_address_for(peer: Address) -> str:
-  """The local IPv4 address this host's routes use to reach ``peer`` (its host resolved):
-  127.0.0.1 for a loopback peer, else the one interface facing it, as a connected UDP socket
-  reports it (connect sends nothing). A socket bound to 127.0.0.1 cannot send to another host
+  """The local IPv4 address this host's routes use to reach ``peer`` (its host resolved), as a
+  connected UDP socket reports it (connect sends nothing): 127.0.0.1 for a loopback peer, else
+  the one interface facing it. A socket bound to 127.0.0.1 cannot send to another host
   (EINVAL), and 0.0.0.0 would listen on every interface; this binds the one that is needed.
   OSError when no route leads to ``peer``."""
-  if peer[0].startswith("127."):
-    return LOOPBACK
   with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
     probe.connect(peer)
     return probe.getsockname()[0]
@@ -73,7 +71,7 @@ class UdpEndpoint:
     wrap: Callable[[socket.socket], DatagramSocket] | None = None,
     clock: Callable[[], float] = time.monotonic,
   ):
-    self.peer = None if peer is None else _resolve(peer)  # before the socket: nothing to leak
+    self.peer = None if peer is None else resolve(peer)  # before the socket: nothing to leak
     self._raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
       self._raw.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _SOCKET_BUFFER)
@@ -188,8 +186,8 @@ class UdpEndpoint:
     self.close()
 
 
-def _resolve(addr: Address) -> Address:
-  """Resolves a host name once, so source addresses compare equal to ``peer``."""
+def resolve(addr: Address) -> Address:
+  """Resolves a host name to IPv4 once, so source addresses compare equal to ``peer``."""
   host, port = addr
   info = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
   return info[0][4][0], int(info[0][4][1])

@@ -340,12 +340,15 @@ def parse_address(text: str) -> link.Address:
 def resolve_address(addr: link.Address, what: str) -> link.Address:
   """``addr`` with its host resolved to an IPv4 address, once, before any socket exists;
   raises ValueError naming ``what`` (the flag) and the host it could not resolve."""
-  host, port = addr
   try:
-    info = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    return link.resolve(addr)
   except (OSError, UnicodeError) as e:  # gaierror; UnicodeError: a label over 63 characters
-    raise ValueError(f"{what}: cannot resolve host {host!r} ({_reason(e)})") from None
-  return info[0][4][0], int(info[0][4][1])
+    raise ValueError(f"{what}: cannot resolve host {addr[0]!r} ({os_reason(e)})") from None
+
+
+def host_arg(host: str, flag: str = "--host") -> str:
+  """A bind address flag's host, resolved ("" stays the wildcard, which getaddrinfo lacks)."""
+  return resolve_address((host, 0), f"{flag} {host}")[0] if host else ""
 
 
 def address_arg(text: str, flag: str) -> link.Address:
@@ -368,11 +371,11 @@ def bind_address(peer: link.Address, text: str | None, what: str) -> link.Addres
     return link.local_address_for(peer), 0
   except OSError as e:
     raise ValueError(
-      f"{what}: no route from this host to {peer[0]} ({_reason(e)}); give --bind ADDRESS"
+      f"{what}: no route from this host to {peer[0]} ({os_reason(e)}); give --bind ADDRESS"
     ) from None
 
 
-def _reason(e: BaseException) -> str:
+def os_reason(e: BaseException) -> str:
   """An OS error's text without the ``[Errno N]`` prefix (it names nothing the user can act on)."""
   return getattr(e, "strerror", None) or str(e)
 
@@ -1193,6 +1196,16 @@ SEED_STRIDE = 100003
 """Trial i of a run with ``--seed S`` asks the robot for seed ``S * SEED_STRIDE + i`` (a u64)."""
 
 
+CONTROLLER_FLAGS = {
+  **{f: f for f in ("kp", "kd", "ki", "hold_s", "stop_s", "grip_lead_s", "grip_model")},
+  **{f: f for f in ("fit_frames", "grip_s", "approach_timeout_s", "return_timeout_s")},
+  "return_tol_rad": "return_tol_rad",
+  "i_limit_rad": "i_limit",
+  "max_rate_rad_s": "max_rate",
+}
+"""ControllerConfig field -> the argparse dest of the flag that sets it (``--i-limit``: i_limit)."""
+
+
 def clock_offset_arg(text: str) -> float | None:
   """``--clock-offset-s``: a finite number of seconds, or ``auto`` (None: the receiver's
   estimate). Checked while parsing, as a flag's error, before any file is read."""
@@ -1337,37 +1350,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 
       setup = MarkerSetup.from_scene(HandScene())
     offset = args.clock_offset_s
-    flags = {  # ControllerConfig field -> the flag that sets it
-      "i_limit_rad": "--i-limit",
-      "max_rate_rad_s": "--max-rate",
-      **{
-        f: "--" + f.replace("_", "-")
-        for f in ("kp", "kd", "ki", "hold_s", "stop_s", "grip_lead_s", "grip_model")
-        + ("fit_frames", "grip_s", "approach_timeout_s", "return_timeout_s", "return_tol_rad")
-      },
-    }
     try:
       cfg = ControllerConfig(
         ctrl_dt_s=float(policy.metadata["ctrl_dt_s"]),
-        kp=args.kp,
-        kd=args.kd,
-        ki=args.ki,
-        i_limit_rad=args.i_limit,
-        max_rate_rad_s=args.max_rate,
-        hold_s=args.hold_s,
-        stop_s=args.stop_s,
-        grip_lead_s=args.grip_lead_s,
-        grip_model=args.grip_model,
-        fit_frames=args.fit_frames,
-        grip_s=args.grip_s,
-        approach_timeout_s=args.approach_timeout_s,
-        return_timeout_s=args.return_timeout_s,
-        return_tol_rad=args.return_tol_rad,
         clock_offset_s=offset,
+        **{field: getattr(args, dest) for field, dest in CONTROLLER_FLAGS.items()},
       )
     except ValueError as e:  # its message starts with the field; lead with the flag
-      field = str(e).split(" ", 1)[0]
-      raise ValueError(f"{flags[field]}: {e}" if field in flags else str(e)) from None
+      dest = CONTROLLER_FLAGS.get(str(e).split(" ", 1)[0])
+      raise ValueError(f"--{dest.replace('_', '-')}: {e}" if dest else str(e)) from None
     robot = address_arg(args.robot, "--robot")
     bind = bind_address(robot, args.bind, f"--robot {args.robot}")
     estimator = setup.estimator(calib)

@@ -633,8 +633,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     clock = run.ScaledClock(args.realtime_factor)
     imp = run._impairments(args)
-    # "" is the wildcard address to bind() but no name getaddrinfo knows.
-    host = run.resolve_address((args.host, 0), f"--host {args.host}")[0] if args.host else ""
+    host = run.host_arg(args.host)
     try:
       robot = opened.enter_context(
         SimRobot(
@@ -651,7 +650,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:  # EADDRNOTAVAIL (not this host's address), EADDRINUSE (a taken port)
       raise ValueError(
         f"--host {args.host} --port {args.port} --camera-port {args.camera_port}: cannot bind "
-        f"({run._reason(e)})"
+        f"({run.os_reason(e)})"
       ) from None
     if args.trial_log:  # opened last: a run refused above leaves no empty log behind
       log_f = opened.enter_context(open(args.trial_log, "w", newline=""))

@@ -418,12 +418,12 @@ def main(argv: Sequence[str] | None = None) -> int:
       cmdline.check_output(args.out, "--out", "a demonstrations .npz")
 
       cfg = EnvConfig(object=args.object, obs_velocities=args.obs_velocities)
-      host = run.resolve_address((args.host, 0), f"--host {args.host}")[0] if args.host else ""
+      host = run.host_arg(args.host)
       try:
         rec = Recorder(cfg, bind=(host, args.port), seed=args.seed, clock=clock)
       except OSError as e:  # EADDRNOTAVAIL (not this host's address), EADDRINUSE (a taken port)
         raise ValueError(
-          f"--host {args.host} --port {args.port}: cannot bind ({run._reason(e)})"
+          f"--host {args.host} --port {args.port}: cannot bind ({run.os_reason(e)})"
         ) from None
       with rec:
         host, port = rec.address
