@@ -178,6 +178,16 @@ def test_frame_datagrams_round_trip_and_reject_damage():
       time.sleep(0.05)
       assert src.poll() is None
       assert src.counts["bad_crc"] == 1 and src.counts["old"] == 3
+      # A newer, valid frame from another sender is dropped: only the server feeds the loop.
+      with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as other:
+        other.bind(("127.0.0.1", 0))
+        other.sendto(run.stamp_frame(run.encode_frame(img, 10, 9.0), 9.0), client)
+        time.sleep(0.05)
+        assert src.poll() is None and src.counts["foreign"] == 1
+      server.sendto(run.stamp_frame(run.encode_frame(img, 11, 9.5), 9.5), client)
+      time.sleep(0.05)
+      f = src.poll()
+      assert f is not None and f.t_capture == 9.5 and src.counts["accepted"] == 2
     finally:
       src.close()
 

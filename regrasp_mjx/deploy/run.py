@@ -176,8 +176,10 @@ class UdpFrameSource:
   """Subscribes to a frame server and returns its newest frame from ``poll``.
 
   Only the newest datagram of a burst is JPEG-decoded (older ones are superseded), so a
-  backlog costs no decoding. ``counts``: received, accepted, old (not newer than the last
-  accepted), decode_error and one key per parse reason.
+  backlog costs no decoding. Datagrams from any address but ``server`` (resolved once, as
+  ``link.UdpEndpoint``'s peer) are dropped as ``foreign``: another sender on the network cannot
+  put frames, hence object positions, into the loop. ``counts``: received, accepted, old (not
+  newer than the last accepted), foreign, decode_error and one key per parse reason.
   """
 
   def __init__(
@@ -187,7 +189,7 @@ class UdpFrameSource:
     clock: Callable[[], float] = time.monotonic,
     bind: link.Address = (link.LOOPBACK, 0),
   ):
-    self.server = server
+    self.server = link.resolve(server)  # before the socket: nothing to leak
     self.clock = clock
     self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -203,7 +205,7 @@ class UdpFrameSource:
     self._last_sub = -math.inf
     self._newest_t = -math.inf
     self.counts: dict[str, int] = dict.fromkeys(
-      ("received", "accepted", "old", "decode_error", "socket_errors"), 0
+      ("received", "accepted", "old", "foreign", "decode_error", "socket_errors"), 0
     )
 
   def fileno(self) -> int:
@@ -223,13 +225,16 @@ class UdpFrameSource:
     best = None
     for _ in range(256):
       try:
-        n, _ = self._sock.recvfrom_into(self._buf)
+        n, src = self._sock.recvfrom_into(self._buf)
       except (BlockingIOError, InterruptedError):
         break
       except OSError:
         self.counts["socket_errors"] += 1
         continue
       self.counts["received"] += 1
+      if src != self.server:
+        self.counts["foreign"] += 1
+        continue
       parsed = parse_frame(memoryview(self._buf)[:n])
       if isinstance(parsed, str):
         self.counts[parsed] = self.counts.get(parsed, 0) + 1
