@@ -168,6 +168,39 @@ def load(path: str | pathlib.Path) -> Demos:
   return validate(arrays, f"demonstrations {path}")
 
 
+# The environment settings that change what a demonstration's states and actions are (the
+# physics, the action's size, the grip): randomisation ranges, rewards, noise and the episode's
+# length only change which states are seen, or what they earn.
+DYNAMICS_FIELDS = (
+  "object",
+  "palm",
+  "sim_dt",
+  "ctrl_dt",
+  "wrist_step_rad",
+  "wrist_limit_rad",
+  "grip_close_s",
+  "settle_steps",
+  "solver_iterations",
+  "ls_iterations",
+  "solver_tolerance",
+)
+
+
+def env_differences(demos: Demos, cfg: EnvConfig) -> list[str]:
+  """The ``DYNAMICS_FIELDS`` where the environment the demonstrations record differs from ``cfg``
+  (a field the file does not record counts as different), each as ``"name REC (training CUR)"``."""
+  recorded = demos.metadata.get("env")
+  recorded = recorded if isinstance(recorded, dict) else {}
+  current = cfg.to_dict()
+  out = []
+  for k in DYNAMICS_FIELDS:
+    if k not in recorded:
+      out.append(f"{k} not recorded (training {current[k]!r})")
+    elif recorded[k] != current[k]:
+      out.append(f"{k} {recorded[k]!r} (training {current[k]!r})")
+  return out
+
+
 def save(path: str | pathlib.Path, demos: Demos) -> pathlib.Path:
   """Validates and writes atomically."""
   arrays = demos.to_arrays()

@@ -246,6 +246,11 @@ def train(
   run_dir = pathlib.Path(out_dir)
   ckpt_dir = run_dir / "checkpoints"
   trainer = training.make_trainer(cfg)  # validates the demonstrations before any compilation
+  if trainer.demos is not None and trainer.demos.env_differences:
+    log(
+      f"warning: demonstrations {trainer.demos.path} were recorded in another environment: "
+      + ", ".join(trainer.demos.env_differences)
+    )
   init = training.jit_init(trainer)
   template = init.eval_shape(training.seed_keys(cfg))  # traced once, for init's call too
   run_dir.mkdir(parents=True, exist_ok=True)
@@ -414,6 +419,8 @@ def train(
   for s in range(cfg.seeds):
     one = jax.tree.map(lambda x, s=s: x[s], host)
     extra = {"eval_success": last_eval[s], "epochs": done}
+    if trainer.demos is not None:
+      extra["demos"] = trainer.demos.to_dict()
     export_policy(run_dir / f"policy_seed{s}.npz", cfg, one.policy_params, one.normalizer, s, extra)
     if s == 0:
       export_policy(run_dir / "policy.npz", cfg, one.policy_params, one.normalizer, s, extra)

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import pathlib
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -83,6 +85,22 @@ class Trainer:
   rollout: Any
   """``rollout(state, key) -> (env_state, transitions)``: one update's ``unroll_length`` steps
   of the batch under the current policy (what an update collects; benchmarks time it alone)."""
+  demos: DemosSource | None = None
+  """GAIL's and BC's demonstrations: where they came from (``None`` for PPO)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DemosSource:
+  """A demonstrations file as training read it."""
+
+  path: str
+  sha256: str
+  episodes: int
+  env_differences: tuple[str, ...]
+  """``demos.env_differences`` against the training environment: empty when they match."""
+
+  def to_dict(self) -> dict:
+    return {"path": self.path, "sha256": self.sha256, "episodes": self.episodes}
 
 
 def _expert_arrays(cfg: TrainConfig, obs_size: int):
@@ -94,7 +112,13 @@ def _expert_arrays(cfg: TrainConfig, obs_size: int):
       f"demonstrations {path} have {d.obs_dim}-D observations but the environment's are "
       f"{obs_size}-D (obs_velocities={obs_size == 6})"
     )
-  return jnp.asarray(d.obs), jnp.asarray(d.actions), d.n_episodes
+  source = DemosSource(
+    path=str(path),
+    sha256=hashlib.sha256(pathlib.Path(path).read_bytes()).hexdigest(),
+    episodes=d.n_episodes,
+    env_differences=tuple(demos_lib.env_differences(d, cfg.env)),
+  )
+  return jnp.asarray(d.obs), jnp.asarray(d.actions), source
 
 
 def make_trainer(cfg: TrainConfig) -> Trainer:
@@ -104,10 +128,11 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
   nets = nets_lib.make_networks(obs_size, cfg.net)
   pcfg, gcfg = cfg.ppo, cfg.gail
   use_demos = cfg.algo in ("gail", "bc")
+  demos_source = None
   if use_demos:
-    expert_obs, expert_act, expert_episodes = _expert_arrays(cfg, obs_size)
+    expert_obs, expert_act, demos_source = _expert_arrays(cfg, obs_size)
     n_expert = expert_obs.shape[0]
-    expert_abs_frac = expert_episodes / (n_expert + expert_episodes)
+    expert_abs_frac = demos_source.episodes / (n_expert + demos_source.episodes)
   lr = cfg.bc.learning_rate if cfg.algo == "bc" else pcfg.learning_rate
   optimizer = optax.chain(optax.clip_by_global_norm(pcfg.max_grad_norm), optax.adam(lr))
   disc_optimizer = optax.adam(gcfg.learning_rate)
@@ -406,7 +431,14 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     }
 
   return Trainer(
-    cfg=cfg, env=env, nets=nets, init=init, epoch=epoch, evaluate=evaluate, rollout=rollout
+    cfg=cfg,
+    env=env,
+    nets=nets,
+    init=init,
+    epoch=epoch,
+    evaluate=evaluate,
+    rollout=rollout,
+    demos=demos_source,
   )
 
 

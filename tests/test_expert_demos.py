@@ -1,5 +1,6 @@
 """The scripted expert's success rate, and the demonstrations format and its validator."""
 
+import dataclasses
 import subprocess
 import sys
 
@@ -61,10 +62,33 @@ def test_expert_success_in_mjx_batch(cuboid_env):
   assert float(wins.mean()) >= 0.98
 
 
-def test_shipped_demos_are_valid():
+def test_shipped_demos_are_what_the_documented_command_records():
+  """README: ``python -m regrasp_mjx.demos record --episodes 6 --out demos/cuboid.npz``, run in
+  the environment training uses by default (until 2026-12-18 the file was an older physics')."""
   d = demos.load(demos.DEFAULT_DEMOS)
   assert d.n_episodes == 6 and d.success.all() and d.obs_dim == 4
   assert (d.goal_mm > 0).any() and (d.goal_mm < 0).any()
+  assert d.metadata["env"] == EnvConfig().to_dict()
+  assert demos.env_differences(d, EnvConfig()) == []
+  again = demos.record_expert(EnvConfig(), episodes=6, seed=0)
+  np.testing.assert_array_equal(again.episode_lengths, d.episode_lengths)
+  np.testing.assert_array_equal(again.actions, d.actions)
+  np.testing.assert_allclose(again.obs, d.obs, atol=1e-3)
+
+
+def test_env_differences_name_each_dynamics_field():
+  d = demos.load(demos.DEFAULT_DEMOS)
+  env = dict(d.metadata["env"], sim_dt=0.002)
+  del env["palm"]
+  old = dataclasses.replace(d, metadata={**d.metadata, "env": env})
+  assert demos.env_differences(old, EnvConfig(object="cylinder")) == [
+    "object 'cuboid' (training 'cylinder')",
+    "palm not recorded (training 'pads')",
+    "sim_dt 0.002 (training 0.004)",
+  ]
+  # Ranges, rewards and the episode's length do not change what a demonstrated step is.
+  cfg = EnvConfig(friction_range=(0.1, 0.5), tilt_shaping=2000.0, episode_steps=100)
+  assert demos.env_differences(d, cfg) == []
 
 
 def test_recorded_goals_do_not_reuse_the_twins_uniforms():

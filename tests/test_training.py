@@ -6,6 +6,7 @@ runs are served by the persistent compilation cache.
 
 import csv
 import dataclasses
+import hashlib
 import subprocess
 import sys
 import types
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 from configs import tiny
 
-from regrasp_mjx import checkpoint, run, training
+from regrasp_mjx import checkpoint, demos, io, run, training
 from regrasp_mjx.config import EnvConfig, NetConfig, TrainConfig
 from regrasp_mjx.deploy.policy import load_policy
 
@@ -29,12 +30,13 @@ def _rows(path):
 @pytest.fixture(scope="module")
 def gail_two_seeds(tmp_path_factory):
   out = tmp_path_factory.mktemp("gail")
-  res = run.train(tiny("gail", seeds=2, epochs=3), out, progress=False, log=lambda *_: None)
-  return out, res
+  logged = []
+  res = run.train(tiny("gail", seeds=2, epochs=3), out, progress=False, log=logged.append)
+  return out, res, logged
 
 
 def test_gail_learns_and_seeds_differ(gail_two_seeds):
-  out, res = gail_two_seeds
+  out, res, logged = gail_two_seeds
   rows = _rows(out / "metrics.csv")
   assert {r["seed"] for r in rows} == {"0", "1"}
   # Epoch 0 is the untrained policy (its greedy action is one fixed tilt or a hold).
@@ -50,6 +52,35 @@ def test_gail_learns_and_seeds_differ(gail_two_seeds):
   for f in ("config.json", "curves.png", "policy.npz", "policy_seed1.npz"):
     assert (out / f).is_file(), f
   assert checkpoint.list_checkpoints(out / "checkpoints")
+  # The shipped demonstrations were recorded in the training environment: no warning, and the
+  # policy names the file it learned from by its hash.
+  assert not [m for m in logged if m.startswith("warning:")], logged
+  shipped = demos.DEFAULT_DEMOS
+  assert load_policy(out / "policy_seed1.npz").metadata["demos"] == {
+    "path": str(shipped),
+    "sha256": hashlib.sha256(shipped.read_bytes()).hexdigest(),
+    "episodes": 6,
+  }
+
+
+def test_demonstrations_of_another_environment_are_named(tmp_path):
+  # The shipped arrays with only their recorded environment changed to the file's state before
+  # 2026-12-18 (2 ms steps, no palm field): gail_two_seeds' programs, served by the cache.
+  arrays = io.load_npz(demos.DEFAULT_DEMOS)
+  meta = io.array_to_json(arrays["metadata"])
+  meta["env"]["sim_dt"] = 0.002
+  del meta["env"]["palm"]
+  path = io.atomic_save_npz(tmp_path / "old.npz", {**arrays, "metadata": io.json_to_array(meta)})
+  logged = []
+  cfg = tiny("gail", seeds=2, epochs=1, demos=str(path))
+  run.train(cfg, tmp_path / "run", progress=False, log=logged.append)
+  warned = [m for m in logged if m.startswith("warning:")]
+  assert len(warned) == 1, logged
+  assert f"demonstrations {path} were recorded in another environment" in warned[0]
+  assert "palm not recorded (training 'pads')" in warned[0]
+  assert "sim_dt 0.002 (training 0.004)" in warned[0]
+  meta = load_policy(tmp_path / "run" / "policy.npz").metadata["demos"]
+  assert meta["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def test_bc_learns_from_demos(tmp_path):
