@@ -40,7 +40,7 @@ ppo_timed() {
 race() {
   local epochs=$2 i j s
   split_sets "${BRAX_SETS:-${XLA_FLAGS:-}}"; local bsets=("${sets[@]}")
-  split_sets "${FLAG_SETS:-}"
+  split_sets "${FLAG_SETS:-${PPO_XLA:-}}"  # unset, ours runs under PPO_XLA (then XLA_FLAGS)
   for s in $1; do
     for i in "${!sets[@]}"; do
       PPO_XLA="${sets[$i]}" ppo_timed seed${s}_f$i $3 --epochs $epochs --target-success 0.95 --seed $s \
@@ -87,8 +87,8 @@ for job in "$@"; do
       wall_since "$t0" | tee -a "$out/log.txt"
       cp "/tmp/run_$job/metrics.csv" "$out/metrics_$job.csv"; cp "/tmp/run_$job/policy.npz" "$out/policy_$job.npz" ;;
     scaling)
-      # Training throughput against envs and seeds, the epoch's split into physics / acting /
-      # learning, and PPO at the preset's batch (against Brax PPO's, job brax_ppo).
+      # GAIL's training throughput against envs and seeds, and the epoch's split into physics /
+      # acting / learning (PPO at the preset's batch: job scaling_ppo).
       timeout ${SCALE_S:-480} python3 bench/train_scaling.py --preset gpu --algos gail --num-envs ${SCALE_ENVS:-1024 4096 16384 65536} \
         --seeds 1 2 8 --out "$out/scaling_gail.json" 2>&1 | grep --line-buffered -v warp | tee -a "$out/log.txt" ;;
     scaling_ppo)

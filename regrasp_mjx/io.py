@@ -72,6 +72,15 @@ def atomic_write_json(path: str | os.PathLike, obj) -> pathlib.Path:
   return atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
+def open_log(path: str | os.PathLike):
+  """Opens a text log that grows while a command runs, making the folders above it (as
+  ``cmdline.check_output`` promises). Not atomic: a log's rows are meant to be read as they come,
+  and one cut short by a crash is still the record of what happened until then."""
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  return open(path, "w", newline="")  # noqa: SIM115 - the caller closes it
+
+
 def is_temporary(path: str | os.PathLike) -> bool:
   """Whether ``path`` is named like atomic_write_bytes's temporary files (``.NAME.*.tmp``)."""
   name = pathlib.Path(path).name

@@ -48,10 +48,15 @@ class TrainState:
   """The batched environment state, [num_envs, ...]."""
   key: jax.Array
   env_steps: jax.Array
-  """Environment steps taken so far (per seed), float32 to avoid int32 overflow."""
+  """Environment steps taken so far (per seed), float32 to avoid int32 overflow (2.1e9 steps:
+  under two hours of the gpu preset on an H100). Exact while below 2^24 times the largest power
+  of two that divides ``batch_size`` (every preset's is a power of two: 3.4e10 steps for the cpu
+  preset, 2.2e12 for the gpu preset); past that an update may round it by half a float32
+  spacing."""
   updates: jax.Array
   episodes: jax.Array
-  """Training episodes completed so far."""
+  """Training episodes completed so far, float32: exact to 2^24 (16.8 million) episodes, then
+  within a relative 6e-8 per update (``max_episodes`` stops are checked against it)."""
 
 
 class Transition(NamedTuple):

@@ -497,6 +497,8 @@ def _first_line(proc, timeout_s):
 
 
 def test_cli_controller_and_robot_processes(tmp_path, tilt_path):
+  # docs/DEPLOY_LOOP.md's quick start: every output in folders that do not exist yet.
+  setup, logs = tmp_path / "sim", tmp_path / "logs" / "today"
   robot = subprocess.Popen(
     [
       sys.executable,
@@ -504,8 +506,8 @@ def test_cli_controller_and_robot_processes(tmp_path, tilt_path):
       "regrasp_mjx.deploy.simrobot",
       "--port=0",
       "--camera-port=0",
-      f"--write-setup={tmp_path}",
-      f"--trial-log={tmp_path / 'truth.csv'}",
+      f"--write-setup={setup}",
+      f"--trial-log={setup / 'truth.csv'}",
       "--duration-s=60",
     ],
     stdout=subprocess.PIPE,
@@ -526,12 +528,12 @@ def test_cli_controller_and_robot_processes(tmp_path, tilt_path):
         f"--policy={tilt_path}",
         f"--robot={addr}",
         f"--camera=udp:{cam}",
-        f"--calibration={tmp_path / 'camera.json'}",
-        f"--marker={tmp_path / 'marker.json'}",
+        f"--calibration={setup / 'camera.json'}",
+        f"--marker={setup / 'marker.json'}",
         "--trials=1",
         "--goals=-40",
-        f"--log={tmp_path / 'log.csv'}",
-        f"--summary={tmp_path / 'summary.jsonl'}",
+        f"--log={logs / 'log.csv'}",
+        f"--summary={logs / 'summary.jsonl'}",
         "--grip-lead-s=0.15",
         "--return-timeout-s=0.3",
       ],
@@ -547,13 +549,13 @@ def test_cli_controller_and_robot_processes(tmp_path, tilt_path):
     out, err = robot.communicate(timeout=20)
   assert robot.returncode == 0, err
   assert "simrobot: 1 trials" in out, out
-  with open(tmp_path / "log.csv") as f:
+  with open(logs / "log.csv") as f:
     r = csv.DictReader(f)
     assert tuple(r.fieldnames) == run.LOG_COLUMNS
     rows = list(r)
   assert len(rows) > 50 and {row["trial"] for row in rows} == {"0"}
-  summary = json.loads((tmp_path / "summary.jsonl").read_text())
-  with open(tmp_path / "truth.csv") as f:
+  summary = json.loads((logs / "summary.jsonl").read_text())
+  with open(setup / "truth.csv") as f:
     truth = list(csv.DictReader(f))
   assert len(truth) == 1 and summary["outcome"] == "done" and truth[0]["gripped"] == "True"
   # The two processes agree: the controller's estimate of where the object ended is the truth.

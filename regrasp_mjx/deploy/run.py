@@ -66,7 +66,7 @@ from typing import Any, NamedTuple
 import cv2
 import numpy as np
 
-from regrasp_mjx import cmdline
+from regrasp_mjx import cmdline, io
 from regrasp_mjx.deploy import camera as camera_lib
 from regrasp_mjx.deploy import link, pd, protocol
 from regrasp_mjx.deploy.calibrate import CameraCalibration
@@ -1176,7 +1176,7 @@ class CsvLog:
   """Writes ``LOG_COLUMNS`` rows; floats with 6 significant digits."""
 
   def __init__(self, path: str | os.PathLike):
-    self._f = open(path, "w", newline="")  # noqa: SIM115 - closed by close()
+    self._f = io.open_log(path)  # closed by close()
     self._w = csv.DictWriter(self._f, LOG_COLUMNS)
     self._w.writeheader()
 
@@ -1343,9 +1343,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     clock = ScaledClock(args.realtime_factor)
     for flag, out in (("--log", args.log), ("--summary", args.summary)):
       if out:
-        cmdline.check_output(out, flag, "a file")
-        if not pathlib.Path(out).parent.is_dir():  # this command makes no folders
-          raise ValueError(f"{flag} {out}: folder {pathlib.Path(out).parent} does not exist")
+        cmdline.check_output(out, flag, "a file")  # the folders above are made when it opens
     policy = load_policy(args.policy)
     calib = CameraCalibration.load(args.calibration)
     if args.marker:
@@ -1386,7 +1384,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     log = CsvLog(args.log) if args.log else None
     if log is not None:
       opened.callback(log.close)
-    summary = open(args.summary, "w") if args.summary else None  # noqa: SIM115
+    summary = io.open_log(args.summary) if args.summary else None
     if summary is not None:
       opened.callback(summary.close)
   except (ValueError, OSError) as e:

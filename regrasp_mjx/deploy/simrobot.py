@@ -58,7 +58,7 @@ import cv2
 import mujoco
 import numpy as np
 
-from regrasp_mjx import cmdline, mdp
+from regrasp_mjx import cmdline, io, mdp
 from regrasp_mjx.config import EnvConfig
 from regrasp_mjx.deploy import link, protocol, run
 from regrasp_mjx.deploy import synthetic as S
@@ -653,7 +653,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"({run.os_reason(e)})"
       ) from None
     if args.trial_log:  # opened last: a run refused above leaves no empty log behind
-      log_f = opened.enter_context(open(args.trial_log, "w", newline=""))
+      log_f = opened.enter_context(io.open_log(args.trial_log))
       writer = csv.DictWriter(log_f, TRUTH_COLUMNS)
       writer.writeheader()
   except (ValueError, OSError) as e:
