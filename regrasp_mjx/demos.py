@@ -70,6 +70,16 @@ class Demos:
   def obs_dim(self) -> int:
     return int(self.obs.shape[1])
 
+  def terminated(self) -> np.ndarray:
+    """[E] bool: whether each episode ended in a terminal state (a success, or a failure before
+    the recorded environment's ``episode_steps``, i.e. a drop) rather than at the time limit,
+    which truncates an episode without ending the task. Without a recorded limit every end
+    counts as terminal."""
+    limit = self.metadata.get("env", {}).get("episode_steps")
+    if not isinstance(limit, int) or isinstance(limit, bool):
+      return np.ones(self.n_episodes, bool)
+    return self.success | (self.episode_lengths < limit)
+
   def to_arrays(self) -> dict[str, np.ndarray]:
     d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "metadata"}
     d["metadata"] = io.json_to_array(self.metadata)

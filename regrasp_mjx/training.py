@@ -101,6 +101,9 @@ class DemosSource:
   path: str
   sha256: str
   episodes: int
+  terminated: int
+  """Episodes that end in a terminal state (``demos.Demos.terminated``): GAIL's absorbing
+  transitions on the expert side, as ``Transition.terminal`` on the policy's."""
   env_differences: tuple[str, ...]
   """``demos.env_differences`` against the training environment: empty when they match."""
 
@@ -121,6 +124,7 @@ def _expert_arrays(cfg: TrainConfig, obs_size: int):
     path=str(path),
     sha256=hashlib.sha256(pathlib.Path(path).read_bytes()).hexdigest(),
     episodes=d.n_episodes,
+    terminated=int(d.terminated().sum()),
     env_differences=tuple(demos_lib.env_differences(d, cfg.env)),
   )
   return jnp.asarray(d.obs), jnp.asarray(d.actions), source
@@ -137,7 +141,7 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
   if use_demos:
     expert_obs, expert_act, demos_source = _expert_arrays(cfg, obs_size)
     n_expert = expert_obs.shape[0]
-    expert_abs_frac = demos_source.episodes / (n_expert + demos_source.episodes)
+    expert_abs_frac = demos_source.terminated / (n_expert + demos_source.terminated)
   lr = cfg.bc.learning_rate if cfg.algo == "bc" else pcfg.learning_rate
   optimizer = optax.chain(optax.clip_by_global_norm(pcfg.max_grad_norm), optax.adam(lr))
   disc_optimizer = optax.adam(gcfg.learning_rate)

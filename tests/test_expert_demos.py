@@ -76,6 +76,34 @@ def test_shipped_demos_are_what_the_documented_command_records():
   np.testing.assert_allclose(again.obs, d.obs, atol=1e-3)
 
 
+def test_only_terminal_demonstration_ends_count_as_absorbing():
+  """A demonstration held to the time limit was truncated, not ended: GAIL's expert side gets
+  no absorbing transition for it (the policy's side counts only terminations too)."""
+  cfg = EnvConfig()
+  sim = RegraspSim(cfg, seed=0)
+  obs = sim.reset(goal_mm=40.0)
+  ep = {"obs": [], "actions": [], "rewards": []}
+  while True:  # holding level: the object never slides, the episode runs out
+    r = sim.step(0)
+    ep["obs"].append(obs)
+    ep["actions"].append(0)
+    ep["rewards"].append(r.reward)
+    obs = r.obs
+    if r.done:
+      break
+  ep.update(object="cuboid", friction=sim.friction, mass_g=sim.mass_g, goal_mm=40.0, success=False)
+  assert len(ep["actions"]) == cfg.episode_steps and not r.success
+  shipped = demos.load(demos.DEFAULT_DEMOS)
+  mixed = demos.from_episodes([ep], cfg, "test")
+  np.testing.assert_array_equal(mixed.terminated(), [False])
+  np.testing.assert_array_equal(shipped.terminated(), np.ones(6, bool))
+  # A failure before the limit (a drop) is terminal; without a recorded limit every end is.
+  short = dataclasses.replace(mixed, episode_lengths=np.array([cfg.episode_steps - 1]))
+  np.testing.assert_array_equal(short.terminated(), [True])
+  unknown = dataclasses.replace(mixed, metadata={"obs_names": list(cfg.obs_names)})
+  np.testing.assert_array_equal(unknown.terminated(), [True])
+
+
 def test_env_differences_name_each_dynamics_field():
   d = demos.load(demos.DEFAULT_DEMOS)
   env = dict(d.metadata["env"], sim_dt=0.002)
