@@ -75,7 +75,8 @@ class Demos:
     the recorded environment's ``episode_steps``, i.e. a drop) rather than at the time limit,
     which truncates an episode without ending the task. Without a recorded limit every end
     counts as terminal."""
-    limit = self.metadata.get("env", {}).get("episode_steps")
+    env = self.metadata.get("env")
+    limit = env.get("episode_steps") if isinstance(env, dict) else None
     if not isinstance(limit, int) or isinstance(limit, bool):
       return np.ones(self.n_episodes, bool)
     return self.success | (self.episode_lengths < limit)

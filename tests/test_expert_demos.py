@@ -100,8 +100,9 @@ def test_only_terminal_demonstration_ends_count_as_absorbing():
   # A failure before the limit (a drop) is terminal; without a recorded limit every end is.
   short = dataclasses.replace(mixed, episode_lengths=np.array([cfg.episode_steps - 1]))
   np.testing.assert_array_equal(short.terminated(), [True])
-  unknown = dataclasses.replace(mixed, metadata={"obs_names": list(cfg.obs_names)})
-  np.testing.assert_array_equal(unknown.terminated(), [True])
+  for meta in ({}, {"env": "cuboid"}, {"env": {"episode_steps": "150"}}):
+    unknown = dataclasses.replace(mixed, metadata={"obs_names": list(cfg.obs_names), **meta})
+    np.testing.assert_array_equal(unknown.terminated(), [True])
 
 
 def test_env_differences_name_each_dynamics_field():
