@@ -65,22 +65,25 @@ def test_gail_learns_and_seeds_differ(gail_two_seeds):
 
 def test_demonstrations_of_another_environment_are_named(tmp_path):
   # The shipped arrays with only their recorded environment changed to the file's state before
-  # 2026-12-18 (2 ms steps, no palm field): gail_two_seeds' programs, served by the cache.
+  # 2026-12-18 (2 ms steps, no palm field). The warning comes before anything compiles: the run
+  # is stopped right after it by an output folder that cannot be made (below a file).
   arrays = io.load_npz(demos.DEFAULT_DEMOS)
   meta = io.array_to_json(arrays["metadata"])
   meta["env"]["sim_dt"] = 0.002
   del meta["env"]["palm"]
   path = io.atomic_save_npz(tmp_path / "old.npz", {**arrays, "metadata": io.json_to_array(meta)})
+  (tmp_path / "file").write_text("")
   logged = []
   cfg = tiny("gail", seeds=2, epochs=1, demos=str(path))
-  run.train(cfg, tmp_path / "run", progress=False, log=logged.append)
-  warned = [m for m in logged if m.startswith("warning:")]
-  assert len(warned) == 1, logged
-  assert f"demonstrations {path} were recorded in another environment" in warned[0]
-  assert "palm not recorded (training 'pads')" in warned[0]
-  assert "sim_dt 0.002 (training 0.004)" in warned[0]
-  meta = load_policy(tmp_path / "run" / "policy.npz").metadata["demos"]
-  assert meta["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+  with pytest.raises(OSError):
+    run.train(cfg, tmp_path / "file" / "run", progress=False, log=logged.append)
+  assert len(logged) == 1, logged
+  assert logged[0].startswith(
+    f"warning: demonstrations {path} were recorded in another environment"
+  )
+  assert "palm not recorded (training 'pads')" in logged[0]
+  assert "sim_dt 0.002 (training 0.004)" in logged[0]
+  assert training.make_trainer(cfg).demos.sha256 == hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def test_bc_learns_from_demos(tmp_path):
