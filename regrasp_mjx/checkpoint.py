@@ -70,10 +70,9 @@ def set_aside(directory: str | pathlib.Path) -> list[pathlib.Path]:
     n += 1
   aside = directory / f"unloadable_{n}"
   aside.mkdir()
-  moved = []
-  for p in found:
-    p.rename(aside / p.name)
-    moved.append(aside / p.name)
+  moved = [aside / p.name for p in found]
+  for p, q in zip(found, moved, strict=True):
+    p.rename(q)
   return moved
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import pathlib
 import sys
@@ -35,6 +36,17 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     if action.default in (None, False, argparse.SUPPRESS) or "default" in (action.help or ""):
       return action.help
     return super()._get_help_string(action)
+
+
+def check_fields(obj, positive: tuple[str, ...] = (), non_negative: tuple[str, ...] = ()) -> None:
+  """ValueError naming the first of ``obj``'s fields ``positive`` (``non_negative``) that is not
+  finite and > 0 (>= 0). Written as not (finite and ...): a NaN fails every comparison, so a
+  bare ``x < 0`` lets it through (a NaN timeout is one that never expires)."""
+  for names, op, ok in ((positive, ">", lambda v: v > 0), (non_negative, ">=", lambda v: v >= 0)):
+    for name in names:
+      v = getattr(obj, name)
+      if not (math.isfinite(v) and ok(v)):
+        raise ValueError(f"{name} must be finite and {op} 0, got {v}")
 
 
 def check_output(path, flag: str, expected: str = "") -> None:

@@ -607,29 +607,30 @@ class ControllerConfig:
   latency seen, so a constant latency then goes unseen (docs/PROTOCOL.md)."""
 
   def __post_init__(self):
-    # Written as not (finite and ...): a NaN fails every comparison, so "x < 0" would pass it,
-    # and a NaN timeout is one that never expires.
-    positive = (
-      "ctrl_dt_s",
-      "max_rate_rad_s",
-      "hold_s",
-      "stop_s",
-      "grip_radius_mm",
-      "grip_s",
-      "approach_timeout_s",
-      "return_tol_rad",
-      "reset_timeout_s",
-      "reset_retry_s",
+    cmdline.check_fields(
+      self,
+      positive=(
+        "ctrl_dt_s",
+        "max_rate_rad_s",
+        "hold_s",
+        "stop_s",
+        "grip_radius_mm",
+        "grip_s",
+        "approach_timeout_s",
+        "return_tol_rad",
+        "reset_timeout_s",
+        "reset_retry_s",
+      ),
+      non_negative=(
+        "kp",
+        "kd",
+        "ki",
+        "i_limit_rad",
+        "grip_lead_s",
+        "return_timeout_s",
+        "stop_linger_s",
+      ),
     )
-    for name in positive:
-      v = getattr(self, name)
-      if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be finite and > 0, got {v}")
-    non_negative = ("kp", "kd", "ki", "i_limit_rad", "grip_lead_s", "return_timeout_s")
-    for name in (*non_negative, "stop_linger_s"):
-      v = getattr(self, name)
-      if not (math.isfinite(v) and v >= 0):
-        raise ValueError(f"{name} must be finite and >= 0, got {v}")
     if not self.hold_s < self.stop_s:
       raise ValueError(f"need hold_s < stop_s, got {self.hold_s}, {self.stop_s}")
     if self.clock_offset_s is not None and not math.isfinite(self.clock_offset_s):

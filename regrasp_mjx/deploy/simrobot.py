@@ -98,16 +98,12 @@ class SimRobotConfig:
   one host; None: estimate it."""
 
   def __post_init__(self):
-    # not (finite and ...): NaN passes every "x < 0" test, and a NaN noise_sigma would turn
-    # the noise off without a word (the renderer adds noise only when sigma > 0).
-    for name in ("camera_fps", "command_timeout_s", "command_max_age_s", "max_goal_mm"):
-      v = getattr(self, name)
-      if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be finite and > 0, got {v}")
-    for name in ("camera_latency_s", "noise_sigma", "blur_sigma_px", "max_object_mm"):
-      v = getattr(self, name)
-      if not (math.isfinite(v) and v >= 0):
-        raise ValueError(f"{name} must be finite and >= 0, got {v}")
+    # A NaN noise_sigma would turn the noise off without a word (noise is added when sigma > 0).
+    cmdline.check_fields(
+      self,
+      positive=("camera_fps", "command_timeout_s", "command_max_age_s", "max_goal_mm"),
+      non_negative=("camera_latency_s", "noise_sigma", "blur_sigma_px", "max_object_mm"),
+    )
     if not 1 <= self.jpeg_quality <= 100:
       raise ValueError(f"jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
     if self.clock_offset_s is not None and not math.isfinite(self.clock_offset_s):
