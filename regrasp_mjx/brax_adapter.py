@@ -10,6 +10,9 @@ changelog documents (``jax.device_put`` with a ``NamedSharding`` over the device
 
 from __future__ import annotations
 
+from regrasp_mjx import mjx_import  # noqa: F401  (first: silences MJX's Warp notice)
+
+# isort: split
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -12,6 +12,9 @@ Control: one control step is ``ctrl_dt / sim_dt`` physics steps (default 5 x 4 m
 
 from __future__ import annotations
 
+from regrasp_mjx import mjx_import  # noqa: F401  (first: silences MJX's Warp notice)
+
+# isort: split
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State

@@ -11,6 +11,9 @@ policy(obs, key)`` follows Brax. The normalizer is Brax's running statistics.
 
 from __future__ import annotations
 
+from regrasp_mjx import mjx_import  # noqa: F401  (first: silences MJX's Warp notice)
+
+# isort: split
 from collections.abc import Sequence
 
 import flax.linen as nn

@@ -12,6 +12,9 @@ program, and the environment axis can be sharded over local devices (``shard_bat
 
 from __future__ import annotations
 
+from regrasp_mjx import mjx_import  # noqa: F401  (first: silences MJX's Warp notice)
+
+# isort: split
 import dataclasses
 import functools
 import hashlib

@@ -23,8 +23,7 @@ POLICY = ROOT / "policies" / "gail_cuboid.npz"
 
 
 def _first_line_only(err: str) -> list[str]:
-  # mujoco.mjx prints "Failed to import warp" on import when warp is absent: not ours.
-  return [line for line in err.splitlines() if line.strip() and "warp" not in line]
+  return [line for line in err.splitlines() if line.strip()]
 
 
 @pytest.fixture(scope="module")
@@ -243,6 +242,17 @@ def test_every_command_rejects_bad_input_in_one_line(files):
   # A refused command leaves nothing behind: simrobot's --trial-log t.csv (refused at the bind)
   # and teleop record's --out t.npz are never made.
   assert not (files / "t.csv").exists() and not (files / "t.npz").exists()
+
+
+def test_importing_the_trainers_prints_nothing():
+  # mujoco-mjx prints two lines on stdout about its optional Warp backend when imported without
+  # it; regrasp_mjx.mjx_import, imported first by every module that imports MJX or Brax, drops
+  # them, so a command's output starts with its own lines.
+  code = "import regrasp_mjx.run, regrasp_mjx.brax_adapter, regrasp_mjx.evaluation, brax.envs"
+  env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT)}
+  r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+  assert r.returncode == 0, r.stderr
+  assert r.stdout == ""
 
 
 def test_xla_flags_keep_the_users_flags():

@@ -179,7 +179,7 @@ def test_bad_grids_rejected_by_the_cli():
   }
   for msg, proc in procs.items():
     out, err = proc.communicate(timeout=60)
-    err_lines = [line for line in err.splitlines() if "warp" not in line]
+    err_lines = err.splitlines()
     assert proc.returncode == 2, (msg, err)
     assert len(err_lines) == 1 and err_lines[0].startswith("error: ") and msg in err_lines[0], err
     assert out == ""
