@@ -1,6 +1,7 @@
 """The scripted expert's success rate, and the demonstrations format and its validator."""
 
 import dataclasses
+import hashlib
 import subprocess
 import sys
 
@@ -11,6 +12,7 @@ import pytest
 
 from regrasp_mjx import demos, expert, io
 from regrasp_mjx.config import EnvConfig
+from regrasp_mjx.deploy.policy import load_policy
 from regrasp_mjx.sim import RegraspSim
 
 RANDOMIZED = dict(friction_range=(0.1, 0.5), mass_range_g=(100.0, 200.0))
@@ -74,6 +76,17 @@ def test_shipped_demos_are_what_the_documented_command_records():
   np.testing.assert_array_equal(again.episode_lengths, d.episode_lengths)
   np.testing.assert_array_equal(again.actions, d.actions)
   np.testing.assert_allclose(again.obs, d.obs, atol=1e-3)
+
+
+def test_shipped_policies_learned_from_the_shipped_demonstrations():
+  """Re-recording ``demos/cuboid.npz`` leaves every shipped GAIL and BC policy, and the figures
+  of them, to a file that is no longer there: each names the SHA-256 of what it learned from."""
+  digest = hashlib.sha256(demos.DEFAULT_DEMOS.read_bytes()).hexdigest()
+  shipped = sorted((demos.DEFAULT_DEMOS.parent.parent / "policies").glob("*.npz"))
+  learned = [p for p in shipped if load_policy(p).metadata["algo"] in ("gail", "bc")]
+  assert len(learned) == 4, shipped
+  for path in learned:
+    assert load_policy(path).metadata["demos"]["sha256"] == digest, path.name
 
 
 def test_only_terminal_demonstration_ends_count_as_absorbing():
