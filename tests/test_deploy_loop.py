@@ -535,6 +535,7 @@ def test_cli_controller_and_robot_processes(tmp_path, tilt_path):
         f"--log={logs / 'log.csv'}",
         f"--summary={logs / 'summary.jsonl'}",
         "--grip-lead-s=0.15",
+        "--grip-model=accel",
         "--return-timeout-s=0.3",
       ],
       capture_output=True,
