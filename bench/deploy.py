@@ -27,6 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
+from regrasp_mjx import cmdline  # noqa: E402
 from regrasp_mjx.deploy import synthetic as S  # noqa: E402
 from regrasp_mjx.deploy.marker import MarkerEstimator  # noqa: E402
 from regrasp_mjx.deploy.policy import load_policy, save_policy  # noqa: E402
@@ -292,7 +293,7 @@ def main() -> None:
     "command": " ".join(["python", *sys.argv]),
     "machine": {
       "platform": platform.platform(),
-      "processor": _cpu_model(),
+      "processor": cmdline.cpu_description(),
       "cpu_affinity": sorted(os.sched_getaffinity(0)),
       "cv2_threads": cv2.getNumThreads(),
       "python": platform.python_version(),
@@ -345,16 +346,6 @@ def main() -> None:
   out.write_text(json.dumps(res, indent=2) + "\n")
   print_table(res)
   print(f"wrote {out}")
-
-
-def _cpu_model() -> str:
-  try:
-    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-      if line.startswith("model name"):
-        return line.split(":", 1)[1].strip()
-  except OSError:
-    pass
-  return platform.processor()
 
 
 def print_table(r: dict) -> None:

@@ -44,6 +44,7 @@ import time
 
 import numpy as np
 
+from regrasp_mjx import cmdline
 from regrasp_mjx.deploy.run import GRIP_MODELS, ControllerConfig
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
@@ -261,7 +262,11 @@ def main(argv: list[str] | None = None) -> int:
   result = {
     "command": " ".join(["python", "bench/deploy_loop.py", *(argv or sys.argv[1:])]),
     "date": datetime.date.today().isoformat(),
-    "host": {"machine": platform.machine(), "processor": _cpu_name(), "cores": os.cpu_count()},
+    "host": {
+      "machine": platform.machine(),
+      "processor": cmdline.cpu_description(),
+      "cores": os.cpu_count(),
+    },
     "python": platform.python_version(),
     "load_average_start": os.getloadavg(),
     "headline": [],
@@ -328,16 +333,6 @@ def main(argv: list[str] | None = None) -> int:
   out.write_text(json.dumps(result, indent=2) + "\n")
   print(f"wrote {out}")
   return 0
-
-
-def _cpu_name() -> str:
-  try:
-    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-      if line.startswith("model name"):
-        return line.split(":", 1)[1].strip()
-  except OSError:
-    pass
-  return platform.processor()
 
 
 if __name__ == "__main__":

@@ -38,6 +38,33 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     return super()._get_help_string(action)
 
 
+def cpu_description() -> str:
+  """The host CPU as /proc/cpuinfo names it, with its family and model and whether it has
+  AVX-512 ("AMD EPYC (family 26, model 2, AVX-512)"); ``platform.processor()`` elsewhere. CPU
+  training repeats its weights bit for bit on one machine but not across CPU models (README,
+  "The paper's preset"), so the benchmarks and exported policies record it."""
+  fields = {}
+  try:
+    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+      key, _, value = line.partition(":")
+      key = key.strip()
+      if key in ("model name", "cpu family", "model", "flags") and key not in fields:
+        fields[key] = value.strip()
+      if key == "flags":
+        break
+  except OSError:
+    pass
+  if "model name" not in fields:
+    import platform
+
+    return platform.processor() or platform.machine()
+  avx512 = ", AVX-512" if "avx512f" in fields.get("flags", "").split() else ""
+  return (
+    f"{fields['model name']} (family {fields.get('cpu family', '?')}, "
+    f"model {fields.get('model', '?')}{avx512})"
+  )
+
+
 def check_fields(obj, positive: tuple[str, ...] = (), non_negative: tuple[str, ...] = ()) -> None:
   """ValueError naming the first of ``obj``'s fields ``positive`` (``non_negative``) that is not
   finite and > 0 (>= 0). Written as not (finite and ...): a NaN fails every comparison, so a

@@ -31,7 +31,19 @@ from regrasp_mjx import __version__, assets, cmdline, io
 from regrasp_mjx.config import EnvConfig
 
 SCHEMA_VERSION = 1
-DEFAULT_DEMOS = pathlib.Path(__file__).resolve().parent.parent / "demos" / "cuboid.npz"
+PROJECT_ROOT = pathlib.Path(__file__).resolve().parent.parent
+DEFAULT_DEMOS = PROJECT_ROOT / "demos" / "cuboid.npz"
+
+
+def recorded_path(path) -> str:
+  """The demonstrations path a policy's metadata keeps: relative to the project for a file in
+  it (``demos/cuboid.npz`` on every checkout), otherwise as given. The SHA-256 beside it is the
+  file's identity."""
+  try:
+    return pathlib.Path(path).resolve().relative_to(PROJECT_ROOT).as_posix()
+  except ValueError:
+    return str(path)
+
 
 _PER_STEP = {"obs": np.float32, "actions": np.int32, "rewards": np.float32}
 _PER_EPISODE = {

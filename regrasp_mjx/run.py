@@ -231,6 +231,26 @@ def _plot(run_dir: pathlib.Path, rows: list[dict]) -> None:
   io.atomic_write_bytes(run_dir / "curves.png", buf.getvalue())
 
 
+def _trained_on() -> dict:
+  """The machine and versions a policy was trained with: its weights repeat bit for bit only on
+  the same CPU model (or GPU) and versions (README, "The paper's preset")."""
+  from importlib import metadata
+
+  def version(name):
+    try:
+      return metadata.version(name)
+    except metadata.PackageNotFoundError:
+      return None
+
+  return {
+    "backend": jax.default_backend(),
+    "device": jax.devices()[0].device_kind,
+    "devices": jax.device_count(),
+    "cpu": cmdline.cpu_description(),
+    **{k: version(k) for k in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy")},
+  }
+
+
 def train(
   cfg: TrainConfig,
   out_dir: str | pathlib.Path,
@@ -416,9 +436,10 @@ def train(
   from regrasp_mjx.export import export_policy
 
   host = jax.device_get(ts)
+  trained_on = _trained_on()
   for s in range(cfg.seeds):
     one = jax.tree.map(lambda x, s=s: x[s], host)
-    extra = {"eval_success": last_eval[s], "epochs": done}
+    extra = {"eval_success": last_eval[s], "epochs": done, "trained_on": trained_on}
     if trainer.demos is not None:
       extra["demos"] = trainer.demos.to_dict()
     export_policy(run_dir / f"policy_seed{s}.npz", cfg, one.policy_params, one.normalizer, s, extra)

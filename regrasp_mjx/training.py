@@ -111,7 +111,8 @@ class DemosSource:
   """``demos.env_differences`` against the training environment: empty when they match."""
 
   def to_dict(self) -> dict:
-    return {"path": self.path, "sha256": self.sha256, "episodes": self.episodes}
+    path = demos_lib.recorded_path(self.path)
+    return {"path": path, "sha256": self.sha256, "episodes": self.episodes}
 
 
 def _expert_arrays(cfg: TrainConfig, obs_size: int):

@@ -2,6 +2,7 @@
 
 import dataclasses
 import hashlib
+import pathlib
 import subprocess
 import sys
 
@@ -64,29 +65,78 @@ def test_expert_success_in_mjx_batch(cuboid_env):
   assert float(wins.mean()) >= 0.98
 
 
-def test_shipped_demos_are_what_the_documented_command_records():
-  """README: ``python -m regrasp_mjx.demos record --episodes 6 --out demos/cuboid.npz``, run in
-  the environment training uses by default (until 2026-12-18 the file was an older physics')."""
-  d = demos.load(demos.DEFAULT_DEMOS)
-  assert d.n_episodes == 6 and d.success.all() and d.obs_dim == 4
+@pytest.mark.parametrize("name, velocities", [("cuboid.npz", False), ("cuboid_vel.npz", True)])
+def test_shipped_demos_are_what_the_documented_command_records(name, velocities):
+  """README: ``python -m regrasp_mjx.demos record --episodes 6 [--obs-velocities] --out
+  demos/NAME``, run in the environment training uses by default (until 2026-12-18 the 4-D file
+  was an older physics')."""
+  cfg = EnvConfig(obs_velocities=velocities)
+  d = demos.load(demos.PROJECT_ROOT / "demos" / name)
+  assert d.n_episodes == 6 and d.success.all() and d.obs_dim == cfg.obs_size
   assert (d.goal_mm > 0).any() and (d.goal_mm < 0).any()
-  assert d.metadata["env"] == EnvConfig().to_dict()
-  assert demos.env_differences(d, EnvConfig()) == []
-  again = demos.record_expert(EnvConfig(), episodes=6, seed=0)
+  assert d.metadata["env"] == cfg.to_dict()
+  assert demos.env_differences(d, cfg) == []
+  again = demos.record_expert(cfg, episodes=6, seed=0)
   np.testing.assert_array_equal(again.episode_lengths, d.episode_lengths)
   np.testing.assert_array_equal(again.actions, d.actions)
   np.testing.assert_allclose(again.obs, d.obs, atol=1e-3)
 
 
 def test_shipped_policies_learned_from_the_shipped_demonstrations():
-  """Re-recording ``demos/cuboid.npz`` leaves every shipped GAIL and BC policy, and the figures
-  of them, to a file that is no longer there: each names the SHA-256 of what it learned from."""
-  digest = hashlib.sha256(demos.DEFAULT_DEMOS.read_bytes()).hexdigest()
-  shipped = sorted((demos.DEFAULT_DEMOS.parent.parent / "policies").glob("*.npz"))
+  """Re-recording a shipped demonstrations file leaves every GAIL and BC policy learned from it,
+  and the figures of them, to a file that is no longer there: each policy names the file and its
+  SHA-256, and takes that file's observation. (The four trained before 2026-12-19 evening name
+  it by the absolute path of the checkout that trained them; policies since, by its path in
+  the project: ``demos.recorded_path``.)"""
+  shipped = sorted((demos.PROJECT_ROOT / "policies").glob("*.npz"))
   learned = [p for p in shipped if load_policy(p).metadata["algo"] in ("gail", "bc")]
-  assert len(learned) == 4, shipped
+  assert len(learned) == 5, shipped
+  used = set()
   for path in learned:
-    assert load_policy(path).metadata["demos"]["sha256"] == digest, path.name
+    meta = load_policy(path).metadata
+    record = meta["demos"]
+    source = demos.PROJECT_ROOT / "demos" / pathlib.PurePath(record["path"]).name
+    assert source.is_file(), (path.name, record)
+    assert record["sha256"] == hashlib.sha256(source.read_bytes()).hexdigest(), path.name
+    assert len(meta["obs_names"]) == demos.load(source).obs_dim, path.name
+    used.add(source.name)
+  assert used == {"cuboid.npz", "cuboid_vel.npz"}
+
+
+def _c_policy_success(policy, cfg, episodes, seed=0):
+  sim = RegraspSim(cfg, seed=seed)
+  wins = 0
+  for _ in range(episodes):
+    obs = sim.reset()
+    while True:
+      r = sim.step(policy.act(obs))
+      obs = r.obs
+      if r.done:
+        break
+    wins += r.success
+  return wins / episodes
+
+
+def test_shipped_settled_policy_holds_the_object_after_the_grip():
+  """``policies/gail_settled.npz`` (6-D observation, trained on the settled criterion) keeps the
+  object in the grip window once the finger has closed, where the paper-criterion GAIL overshoots;
+  on the MuJoCo C twin, friction 0.1-0.5 and 100-200 g (README: 0.42-1.00 per cell of the eval
+  grid against 0.00-0.20)."""
+  settled = load_policy(demos.PROJECT_ROOT / "policies" / "gail_settled.npz")
+  paper = load_policy(demos.PROJECT_ROOT / "policies" / "gail_cuboid.npz")
+  meta = settled.metadata["config"]["env"]
+  assert meta["obs_velocities"] and meta["success_after_grip"]
+  cfg = dict(success_after_grip=True, **RANDOMIZED)
+  ours = _c_policy_success(settled, EnvConfig(obs_velocities=True, **cfg), 40)
+  theirs = _c_policy_success(paper, EnvConfig(**cfg), 40)
+  assert ours >= 0.8 and theirs <= 0.3, (ours, theirs)
+
+
+def test_recorded_demonstrations_path_is_the_same_on_every_checkout(tmp_path):
+  assert demos.recorded_path(demos.DEFAULT_DEMOS) == "demos/cuboid.npz"
+  assert demos.recorded_path(str(demos.DEFAULT_DEMOS)) == "demos/cuboid.npz"
+  outside = tmp_path / "mine.npz"
+  assert demos.recorded_path(outside) == str(outside)
 
 
 def test_only_terminal_demonstration_ends_count_as_absorbing():

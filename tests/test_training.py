@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from configs import tiny
 
-from regrasp_mjx import checkpoint, demos, io, run, training
+from regrasp_mjx import checkpoint, cmdline, demos, io, run, training
 from regrasp_mjx.config import EnvConfig, NetConfig, TrainConfig
 from regrasp_mjx.deploy.policy import load_policy
 
@@ -56,8 +56,12 @@ def test_gail_learns_and_seeds_differ(gail_two_seeds):
   # policy names the file it learned from by its hash.
   assert not [m for m in logged if m.startswith("warning:")], logged
   shipped = demos.DEFAULT_DEMOS
+  # Weights repeat only on the same CPU model and versions: the policy says where it was made.
+  made = load_policy(out / "policy_seed1.npz").metadata["trained_on"]
+  assert made["backend"] == jax.default_backend() and made["jax"] == jax.__version__, made
+  assert made["cpu"] == cmdline.cpu_description() and made["mujoco-mjx"], made
   assert load_policy(out / "policy_seed1.npz").metadata["demos"] == {
-    "path": str(shipped),
+    "path": "demos/cuboid.npz",
     "sha256": hashlib.sha256(shipped.read_bytes()).hexdigest(),
     "episodes": 6,
   }
