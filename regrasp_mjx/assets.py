@@ -14,7 +14,8 @@ import pathlib
 
 import mujoco
 
-ASSETS_DIR = pathlib.Path(__file__).resolve().parent.parent / "assets"
+PROJECT_ROOT = pathlib.Path(__file__).resolve().parent.parent
+ASSETS_DIR = PROJECT_ROOT / "assets"
 _OBJECT_MARKER = "<!-- OBJECT -->"
 
 

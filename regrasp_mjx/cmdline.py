@@ -16,6 +16,7 @@ import importlib
 import math
 import os
 import pathlib
+import platform
 import sys
 import threading
 
@@ -55,14 +56,25 @@ def cpu_description() -> str:
   except OSError:
     pass
   if "model name" not in fields:
-    import platform
-
     return platform.processor() or platform.machine()
   avx512 = ", AVX-512" if "avx512f" in fields.get("flags", "").split() else ""
   return (
     f"{fields['model name']} (family {fields.get('cpu family', '?')}, "
     f"model {fields.get('model', '?')}{avx512})"
   )
+
+
+def package_versions(names) -> dict:
+  """Installed distribution versions by name (None where one is not installed)."""
+  from importlib import metadata
+
+  out = {}
+  for name in names:
+    try:
+      out[name] = metadata.version(name)
+    except metadata.PackageNotFoundError:
+      out[name] = None
+  return out
 
 
 def check_fields(obj, positive: tuple[str, ...] = (), non_negative: tuple[str, ...] = ()) -> None:

@@ -31,8 +31,7 @@ from regrasp_mjx import __version__, assets, cmdline, io
 from regrasp_mjx.config import EnvConfig
 
 SCHEMA_VERSION = 1
-PROJECT_ROOT = pathlib.Path(__file__).resolve().parent.parent
-DEFAULT_DEMOS = PROJECT_ROOT / "demos" / "cuboid.npz"
+DEFAULT_DEMOS = assets.PROJECT_ROOT / "demos" / "cuboid.npz"
 
 
 def recorded_path(path) -> str:
@@ -40,7 +39,7 @@ def recorded_path(path) -> str:
   it (``demos/cuboid.npz`` on every checkout), otherwise as given. The SHA-256 beside it is the
   file's identity."""
   try:
-    return pathlib.Path(path).resolve().relative_to(PROJECT_ROOT).as_posix()
+    return pathlib.Path(path).resolve().relative_to(assets.PROJECT_ROOT).as_posix()
   except ValueError:
     return str(path)
 

@@ -29,7 +29,6 @@ import csv
 import dataclasses
 import functools
 import hashlib
-import importlib.metadata
 import io as _io
 import itertools
 import json
@@ -46,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from regrasp_mjx import assets, expert, io, mdp
+from regrasp_mjx import assets, cmdline, expert, io, mdp
 from regrasp_mjx.config import EnvConfig
 from regrasp_mjx.deploy import policy as np_policy
 
@@ -621,12 +620,8 @@ def _code_fingerprint() -> str:
       if f.is_file() and f.suffix in (".py", ".xml", ".stl", ".obj", ".msh", ".png"):
         h.update(str(f.relative_to(root)).encode())
         h.update(f.read_bytes())
-  for dist in ("jax", "jaxlib", "mujoco", "mujoco-mjx"):
-    try:
-      version = importlib.metadata.version(dist)
-    except importlib.metadata.PackageNotFoundError:
-      version = "-"
-    h.update(f"{dist}={version};".encode())
+  for dist, version in cmdline.package_versions(("jax", "jaxlib", "mujoco", "mujoco-mjx")).items():
+    h.update(f"{dist}={version or '-'};".encode())
   return h.hexdigest()
 
 

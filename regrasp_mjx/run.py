@@ -234,20 +234,12 @@ def _plot(run_dir: pathlib.Path, rows: list[dict]) -> None:
 def _trained_on() -> dict:
   """The machine and versions a policy was trained with: its weights repeat bit for bit only on
   the same CPU model (or GPU) and versions (README, "The paper's preset")."""
-  from importlib import metadata
-
-  def version(name):
-    try:
-      return metadata.version(name)
-    except metadata.PackageNotFoundError:
-      return None
-
   return {
     "backend": jax.default_backend(),
     "device": jax.devices()[0].device_kind,
     "devices": jax.device_count(),
     "cpu": cmdline.cpu_description(),
-    **{k: version(k) for k in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy")},
+    **cmdline.package_versions(("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy")),
   }
 
 

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from regrasp_mjx import demos, expert, io
+from regrasp_mjx import assets, demos, expert, io
 from regrasp_mjx.config import EnvConfig
 from regrasp_mjx.deploy.policy import load_policy
 from regrasp_mjx.sim import RegraspSim
@@ -19,13 +19,19 @@ from regrasp_mjx.sim import RegraspSim
 RANDOMIZED = dict(friction_range=(0.1, 0.5), mass_range_g=(100.0, 200.0))
 
 
-def _c_expert_success(cfg, episodes, seed=0):
+def _c_success(cfg, episodes, act=None, seed=0):
+  """Success rate on the C twin of ``act(obs)`` (a policy's), or of the scripted expert."""
   sim = RegraspSim(cfg, seed=seed)
   wins = 0
   for _ in range(episodes):
-    sim.reset()
+    obs = sim.reset()
     while True:
-      r = sim.step(int(expert.expert_action(sim.object_mm, sim.goal_mm, sim.object_vel_mm_s)))
+      if act is None:
+        a = int(expert.expert_action(sim.object_mm, sim.goal_mm, sim.object_vel_mm_s))
+      else:
+        a = act(obs)
+      r = sim.step(a)
+      obs = r.obs
       if r.done:
         break
     wins += r.success
@@ -35,7 +41,7 @@ def _c_expert_success(cfg, episodes, seed=0):
 @pytest.mark.parametrize("settle", [False, True])
 def test_expert_success_on_the_c_twin(settle):
   cfg = EnvConfig(success_after_grip=settle, **RANDOMIZED)
-  assert _c_expert_success(cfg, 100) >= 0.98
+  assert _c_success(cfg, 100) >= 0.98
 
 
 def test_expert_success_in_mjx_batch(cuboid_env):
@@ -71,7 +77,7 @@ def test_shipped_demos_are_what_the_documented_command_records(name, velocities)
   demos/NAME``, run in the environment training uses by default (until 2026-12-18 the 4-D file
   was an older physics')."""
   cfg = EnvConfig(obs_velocities=velocities)
-  d = demos.load(demos.PROJECT_ROOT / "demos" / name)
+  d = demos.load(assets.PROJECT_ROOT / "demos" / name)
   assert d.n_episodes == 6 and d.success.all() and d.obs_dim == cfg.obs_size
   assert (d.goal_mm > 0).any() and (d.goal_mm < 0).any()
   assert d.metadata["env"] == cfg.to_dict()
@@ -88,33 +94,22 @@ def test_shipped_policies_learned_from_the_shipped_demonstrations():
   SHA-256, and takes that file's observation. (The four trained before 2026-12-19 evening name
   it by the absolute path of the checkout that trained them; policies since, by its path in
   the project: ``demos.recorded_path``.)"""
-  shipped = sorted((demos.PROJECT_ROOT / "policies").glob("*.npz"))
-  learned = [p for p in shipped if load_policy(p).metadata["algo"] in ("gail", "bc")]
+  shipped = sorted((assets.PROJECT_ROOT / "policies").glob("*.npz"))
+  metas = {p.name: load_policy(p).metadata for p in shipped}
+  learned = {name: m for name, m in metas.items() if m["algo"] in ("gail", "bc")}
   assert len(learned) == 5, shipped
+  files = {p.name: p for p in (assets.PROJECT_ROOT / "demos").glob("*.npz")}
+  digest = {name: hashlib.sha256(p.read_bytes()).hexdigest() for name, p in files.items()}
+  obs_dim = {name: demos.load(p).obs_dim for name, p in files.items()}
   used = set()
-  for path in learned:
-    meta = load_policy(path).metadata
+  for name, meta in learned.items():
     record = meta["demos"]
-    source = demos.PROJECT_ROOT / "demos" / pathlib.PurePath(record["path"]).name
-    assert source.is_file(), (path.name, record)
-    assert record["sha256"] == hashlib.sha256(source.read_bytes()).hexdigest(), path.name
-    assert len(meta["obs_names"]) == demos.load(source).obs_dim, path.name
-    used.add(source.name)
+    source = pathlib.PurePath(record["path"]).name
+    assert source in files, (name, record)
+    assert record["sha256"] == digest[source], name
+    assert len(meta["obs_names"]) == obs_dim[source], name
+    used.add(source)
   assert used == {"cuboid.npz", "cuboid_vel.npz"}
-
-
-def _c_policy_success(policy, cfg, episodes, seed=0):
-  sim = RegraspSim(cfg, seed=seed)
-  wins = 0
-  for _ in range(episodes):
-    obs = sim.reset()
-    while True:
-      r = sim.step(policy.act(obs))
-      obs = r.obs
-      if r.done:
-        break
-    wins += r.success
-  return wins / episodes
 
 
 def test_shipped_settled_policy_holds_the_object_after_the_grip():
@@ -122,13 +117,13 @@ def test_shipped_settled_policy_holds_the_object_after_the_grip():
   object in the grip window once the finger has closed, where the paper-criterion GAIL overshoots;
   on the MuJoCo C twin, friction 0.1-0.5 and 100-200 g (README: 0.42-1.00 per cell of the eval
   grid against 0.00-0.20)."""
-  settled = load_policy(demos.PROJECT_ROOT / "policies" / "gail_settled.npz")
-  paper = load_policy(demos.PROJECT_ROOT / "policies" / "gail_cuboid.npz")
+  settled = load_policy(assets.PROJECT_ROOT / "policies" / "gail_settled.npz")
+  paper = load_policy(assets.PROJECT_ROOT / "policies" / "gail_cuboid.npz")
   meta = settled.metadata["config"]["env"]
   assert meta["obs_velocities"] and meta["success_after_grip"]
   cfg = dict(success_after_grip=True, **RANDOMIZED)
-  ours = _c_policy_success(settled, EnvConfig(obs_velocities=True, **cfg), 40)
-  theirs = _c_policy_success(paper, EnvConfig(**cfg), 40)
+  ours = _c_success(EnvConfig(obs_velocities=True, **cfg), 40, settled.act)
+  theirs = _c_success(EnvConfig(**cfg), 40, paper.act)
   assert ours >= 0.8 and theirs <= 0.3, (ours, theirs)
 
 
