@@ -18,6 +18,10 @@ control tick, the tick itself plus decoding and estimating the frames that arriv
 previous one, as this thread's CPU time (``time.thread_time``: one core, not counting time
 spent descheduled) and as wall time. Results go to ``--out`` as JSON, with the load average.
 
+``--exposure-ms`` (comma-separated) repeats the headline for each camera exposure time: the
+robot averages each frame over the object's positions while the shutter is open (motion blur)
+and stamps it at the exposure's middle; the grid uses the first.
+
 ``--realtime-factor`` runs both processes on a clock that many times faster than the wall.
 Compute (rendering, JPEG, estimation) and any time a process waits for a CPU take fixed wall
 time, so they add ``factor`` times as many simulated milliseconds of latency: on a machine
@@ -58,15 +62,23 @@ def _pinned(cmd: list[str], core: int | None) -> list[str]:
 
 
 def run_cell(
-  args, *, fps: float, latency_ms: float, trials: int, lead: float, work: pathlib.Path
+  args,
+  *,
+  fps: float,
+  latency_ms: float,
+  trials: int,
+  lead: float,
+  work: pathlib.Path,
+  exposure_ms: float = 0.0,
 ) -> dict:
   """One configuration: ``trials`` trials; returns rates, errors and loop-time statistics."""
   work.mkdir(parents=True, exist_ok=True)
   pin = args.pin
   k = args.realtime_factor
   # The marker is up to a frame period plus the latency (plus processing) old just before each
-  # new frame; a hold time below that holds the wrist on every frame.
-  hold_s = args.hold_s or max(0.1, 1.0 / fps + latency_ms / 1000.0 + 0.03)
+  # new frame (a frame is stamped at its exposure's middle); a hold time below that holds the
+  # wrist on every frame.
+  hold_s = args.hold_s or max(0.1, 1.0 / fps + (latency_ms + exposure_ms / 2) / 1000.0 + 0.03)
   robot_cmd = [
     sys.executable,
     "-m",
@@ -76,6 +88,7 @@ def run_cell(
     f"--object={args.object}",
     f"--camera-fps={fps}",
     f"--camera-latency-ms={latency_ms}",
+    f"--exposure-ms={exposure_ms}",
     f"--seed={args.seed}",
     f"--realtime-factor={k}",
     f"--write-setup={work}",
@@ -147,6 +160,7 @@ def run_cell(
   return stats(summaries, truth, rows) | {
     "fps": fps,
     "latency_ms": latency_ms,
+    "exposure_ms": exposure_ms,
     "grip_lead_s": lead,
     "grip_model": args.grip_model,
     "fit_frames": args.fit_frames,
@@ -223,6 +237,11 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--trials", type=int, default=50)
   p.add_argument("--camera-fps", type=float, default=30.0)
   p.add_argument("--camera-latency-ms", type=float, default=30.0)
+  p.add_argument(
+    "--exposure-ms",
+    default="0",
+    help="headline exposure times (motion blur), comma-separated; the grid uses the first",
+  )
   p.add_argument("--grid-fps", default="15,30,60")
   p.add_argument("--grid-latency-ms", default="0,30,60")
   p.add_argument("--grid-trials", type=int, default=10, help="per cell; 0 skips the grid")
@@ -274,18 +293,22 @@ def main(argv: list[str] | None = None) -> int:
   }
   with tempfile.TemporaryDirectory() as tmp:
     tmp = pathlib.Path(args.keep) if args.keep else pathlib.Path(tmp)
-    for lead in leads if args.trials > 0 else []:
+    exposures = _floats(args.exposure_ms)
+    headline = [(e, lead) for e in exposures for lead in leads] if args.trials > 0 else []
+    for exposure, lead in headline:
       c = run_cell(
         args,
         fps=args.camera_fps,
         latency_ms=args.camera_latency_ms,
         trials=args.trials,
         lead=lead,
-        work=tmp / f"headline_{lead}",
+        work=tmp / f"headline_{exposure}_{lead}",
+        exposure_ms=exposure,
       )
       result["headline"].append(c)
       print(
-        f"grip lead {lead:g} s ({args.grip_model}), {args.camera_fps:g} fps, {args.camera_latency_ms:g} ms: "
+        f"grip lead {lead:g} s ({args.grip_model}), {args.camera_fps:g} fps, {args.camera_latency_ms:g} ms, "
+        f"exposure {exposure:g} ms: "
         f"success {c['true_success']:.2f} (controller's estimate {c['success']:.2f}, "
         f"gripped {c['gripped']:.2f}) over {c['trials']} trials; final error median "
         f"{c['true_final_error_mm_median']:.1f} mm, overshoot mean {c['true_overshoot_mm_mean']:.1f} "
@@ -308,6 +331,7 @@ def main(argv: list[str] | None = None) -> int:
               trials=args.grid_trials,
               lead=lead,
               work=tmp / f"grid_{lead}_{fps}_{lat}",
+              exposure_ms=exposures[0],
             )
             result["grid"].append(c)
             print(

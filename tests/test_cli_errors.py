@@ -188,6 +188,11 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (sim + ["--grip-latency-s", "-1"], "--grip-latency-s -1.0: grip_latency_s must be a finite"),
     (sim + ["--noise-sigma", "nan"], "--noise-sigma must be a finite number >= 0, got nan"),
     (sim + ["--camera-fps", "inf"], "--camera-fps must be a finite number > 0, got inf"),
+    (sim + ["--exposure-ms", "nan"], "--exposure-ms must be a finite number >= 0, got nan"),
+    (
+      sim + ["--exposure-ms", "40"],
+      "--exposure-ms must be shorter than the frame period 33.3 ms (--camera-fps 30.0), got 40.0",
+    ),
     (sim + ["--duration-s", "nan"], "--duration-s must be a finite number >= 0"),
     (sim + ["--host", unbindable], (f"--host {unbindable} --port 0", cannot_bind)),
     (sim + ["--host", nohost], f"--host {nohost}: cannot resolve host '{nohost}'"),

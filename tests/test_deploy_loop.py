@@ -30,6 +30,7 @@ import sys
 import threading
 import time
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -192,6 +193,32 @@ def test_frame_datagrams_round_trip_and_reject_damage():
       src.close()
 
 
+def test_an_exposure_samples_the_slide_over_its_shutter_time():
+  # The robot renders a 20 ms exposure at evenly spaced instants of the 20 ms before its end,
+  # about one per 0.5 mm of travel, read from the physics it stepped; a still object gives one.
+  cfg = simrobot.SimRobotConfig(exposure_s=0.02)
+  with contextlib.closing(simrobot.SimRobot(cfg, camera_bind=None)) as robot:
+    sim, t0 = robot.sim, robot._t_phys
+    assert robot._exposed_positions(t0) == [sim.object_mm]
+    sim.d.qpos[sim.ids.wrist_qpos] = sim.d.ctrl[sim.ids.wrist_act] = 0.6  # well past stiction
+    mujoco.mj_forward(sim.m, sim.d)
+    trace = []
+    for i in range(1, 101):  # 0.4 s in 4 ms substeps: the object slides
+      robot._advance_to(t0 + i * 0.004)
+      trace.append((robot._t_phys, sim.object_mm))
+    t = robot._t_phys
+    ys = robot._exposed_positions(t)
+    ts_, ys_ = np.array(trace).T
+    span = abs(np.interp(t, ts_, ys_) - np.interp(t - 0.02, ts_, ys_))
+    assert span > 2.0  # sliding, so several instants
+    assert len(ys) == min(simrobot.EXPOSURE_MAX_SAMPLES, math.ceil(span / 0.5) + 1)
+    k = len(ys)
+    expect = np.interp(t - 0.02 + (np.arange(k) + 0.5) * 0.02 / k, ts_, ys_)
+    np.testing.assert_allclose(ys, expect, atol=1e-9)
+  with pytest.raises(ValueError, match="shorter than the frame period"):
+    simrobot.SimRobotConfig(exposure_s=0.04)
+
+
 def test_tilt_policy_steers_to_its_tilt(tilt):
   pol = tilt
   # w* = -clip(k e, +-0.34), k = 0.34 / 40 mm. Level wrist, goal +40: w* = -0.34, so tilt
@@ -345,8 +372,10 @@ def gentle_tilt(tmp_path_factory):
   )
 
 
-@pytest.mark.parametrize("model, lead", [("velocity", 0.27), ("accel", 0.15)])
-def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead):
+@pytest.mark.parametrize(
+  "model, lead, exposure_s", [("velocity", 0.27, 0.0), ("accel", 0.15, 0.0), ("accel", 0.15, 0.02)]
+)
+def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead, exposure_s):
   # Lead 0.27 s and the gentler tilt gave final errors of 1.7-6.2 mm in 4 runs on the
   # loaded 2-core machine (lead 0.15 s with tilt 0.34 rad overshot by 12-16 mm in 2 of 3).
   # A real-time loop on two shared cores: it missed the 10 mm window once in a full suite
@@ -356,11 +385,20 @@ def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead):
   # object accelerates through 60-110 mm/s; idle, 20 of 20 tries ended 0.3-7.7 mm from the goal;
   # beside one busy core, 11 of 12 (the object at the robot's grip 14.0-19.4 mm, the miss 10.6).
   # The accel model (lead 0.15 s, the fingers' closing time): 20 of 20 idle (0.2-7.3 mm),
-  # 10 of 12 beside a busy core (both misses short, 10.1 and 11.8 mm).
+  # 10 of 12 beside a busy core (both misses short, 10.1 and 11.8 mm). With a 20 ms exposure the
+  # sliding marker smears (up to 5 px at 166 mm/s) and frames are stamped at its middle; that
+  # trial runs at half real time, as docs/DEPLOY_LOOP.md advises: at real time the robot's
+  # rendering of the blur delays its ticks (the bench: 0.91 against 0.98 at 10 ms), and here it
+  # missed all 3 tries once in a full run of this file.
   cfg = run.ControllerConfig(**{**FAST, "grip_lead_s": lead, "grip_model": model})
+  robot_cfg = simrobot.SimRobotConfig(exposure_s=exposure_s)
+  clock = run.ScaledClock(0.5 if exposure_s else 1.0)
   tries = []
   for attempt in range(3):
-    with serving() as robot, controller(robot, gentle_tilt, cfg) as (ctrl, tap, rows):
+    with (
+      serving(cfg=robot_cfg, clock=clock) as robot,
+      controller(robot, gentle_tilt, cfg) as (ctrl, tap, rows),
+    ):
       s = ctrl.run_trial(40.0, seed=1, trial=attempt)
       robot.stop()
     truth = robot.trials[-1]
@@ -374,7 +412,8 @@ def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead):
   assert s.detected >= 0.95 * s.frames > 0
   assert sum(r["mode"] == "run" for r in rows) >= 0.8 * len(rows)
   lat = np.nanmedian([r["frame_latency_s"] for r in rows])
-  assert 0.03 <= lat < 0.08, lat  # configured 30 ms plus rendering, transport and decoding
+  # Configured 30 ms (and half the exposure) plus rendering, transport and decoding.
+  assert 0.03 + exposure_s / 2 <= lat < 0.08 + exposure_s / 2, lat
   assert_only_valid_messages(tap.sent)
   assert_fresh_or_holding(rows, cfg)
   assert robot.counts["comm_timeouts"] == 0

@@ -234,3 +234,40 @@ def test_synthetic_camera_is_deterministic_and_geometrically_exact():
     e = estimator(scene).estimate(frame)
     err = np.linalg.norm(e.corners_px - truth["marker_corners_px"], axis=1)
     assert err.max() < 0.05, err
+
+
+def test_an_exposure_is_the_mean_of_its_instants_and_smears_only_what_moves():
+  # The sensor integrates light: an exposure over 9 instants of an 8 mm slide (11 px on this
+  # camera) is their reflectance's mean, so it equals the mean of the 9 instantaneous frames up
+  # to their quantization (each within 0.5 grey levels), and where nothing moved it is the same.
+  scene, clean = S.HandScene(), S.Imaging(noise_sigma=0.0, blur_sigma_px=0.9)
+  ys = np.linspace(6.0, 14.0, 9)
+  instants = np.stack([S.render_hand(CAM, scene, y, clean)[0] for y in ys]).astype(float)
+  frame = S.render_exposure(CAM, [scene.plates(y)[0] for y in ys], clean).astype(float)
+  assert np.abs(frame - instants.mean(axis=0)).max() <= 1.0
+  still = (instants == instants[0]).all(axis=0)
+  assert 0.3 < still.mean() < 0.99
+  assert np.abs(frame[still] - instants[0][still]).max() <= 1.0
+  # What moved is smeared: far from the middle instant's frame where the object's edges passed.
+  assert np.abs(frame - instants[4])[~still].mean() > 5.0
+  assert S.render_exposure(CAM, [scene.plates(10.0)[0]], clean).tobytes() == (
+    S.render_hand(CAM, scene, 10.0, clean)[0].tobytes()
+  )
+  with pytest.raises(ValueError, match="at least one scene"):
+    S.render_exposure(CAM, [], clean)
+
+
+@pytest.mark.parametrize("travel_mm, detected", [(4.0, True), (16.0, False)])
+def test_motion_blur_reads_the_exposure_middle_until_it_hides_the_code(travel_mm, detected):
+  # Measured (bench/experiments/motion_blur.py, 200 frames per cell, this camera at 1.39 px per
+  # mm): detected in every frame up to 5.6 px of smear with the error unchanged (mean 0.07 mm),
+  # 0.99 at 8.3 px, none from 11.1 px on (a smear of more than one of the pattern's cells).
+  scene, rng = S.HandScene(), np.random.default_rng(5)
+  est = estimator(scene)
+  for y in (-30.0, 0.0, 25.0):
+    ys = y + travel_mm * (np.arange(16) + 0.5) / 16 - travel_mm / 2
+    e = est.estimate(S.render_exposure(CAM, [scene.plates(v)[0] for v in ys], NOISY, rng))
+    if detected:
+      assert e.detected and abs(e.position_mm - y) < 0.4, (y, e)
+    else:
+      assert_not_detected(e)

@@ -1,8 +1,8 @@
 """The simulated robot: the MuJoCo C twin behind the UDP protocol, with a synthetic camera.
 
 ``python -m regrasp_mjx.deploy.simrobot --port PORT [--camera-port CPORT] [--object cuboid]
-[--camera-fps 30] [--camera-latency-ms 30] [--loss 0] [--duplicate 0] [--reorder 0] [--seed 0]
-[--realtime-factor 1] [--write-setup DIR] [--trial-log truth.csv]`` binds 127.0.0.1 (ports 0
+[--camera-fps 30] [--camera-latency-ms 30] [--exposure-ms 0] [--loss 0] [--duplicate 0]
+[--reorder 0] [--seed 0] [--realtime-factor 1] [--write-setup DIR] [--trial-log truth.csv]`` binds 127.0.0.1 (ports 0
 pick free ones; the line ``simrobot: link HOST:PORT camera HOST:CPORT`` on stdout names them)
 and serves until SIGINT/SIGTERM or ``--duration-s``.
 
@@ -25,7 +25,9 @@ What it does, on the clock ``run.ScaledClock(--realtime-factor)``:
   ``object_mm`` (NaN: the palm centre), and an ACK answers. Goals beyond ``max_goal_mm`` and
   objects beyond ``max_object_mm`` are REFUSED.
 - **Camera**: exposures at ``camera_fps``, each rendered (``synthetic.HandScene`` with the
-  object at its simulated position; the camera is fixed to the hand) and JPEG-encoded at once,
+  object at its simulated position; the camera is fixed to the hand; with ``--exposure-ms``,
+  averaged over the object's positions while the shutter is open, and stamped at the
+  exposure's middle) and JPEG-encoded at once,
   then sent ``camera_latency`` after the exposure to every subscribed client (the stream format
   is in ``run.py``). Pixel noise comes from a bank of pre-drawn noise images at random offsets
   (drawing 300k Gaussians per frame would cost more than the rendering).
@@ -85,6 +87,9 @@ class SimRobotConfig:
   noise_sigma: float = 2.5
   """Pixel noise of the synthetic camera (grey levels)."""
   blur_sigma_px: float = 0.9
+  exposure_s: float = 0.0
+  """Shutter open time: a frame averages the scene over the ``exposure_s`` before its capture,
+  so a sliding object smears (motion blur). 0: an instantaneous exposure."""
   command_timeout_s: float = 0.5
   """No valid COMMAND for this long after the first of a trial: hold and report COMM_TIMEOUT."""
   command_max_age_s: float = 0.1
@@ -102,8 +107,19 @@ class SimRobotConfig:
     cmdline.check_fields(
       self,
       positive=("camera_fps", "command_timeout_s", "command_max_age_s", "max_goal_mm"),
-      non_negative=("camera_latency_s", "noise_sigma", "blur_sigma_px", "max_object_mm"),
+      non_negative=(
+        "camera_latency_s",
+        "noise_sigma",
+        "blur_sigma_px",
+        "exposure_s",
+        "max_object_mm",
+      ),
     )
+    if self.exposure_s >= 1.0 / self.camera_fps:
+      raise ValueError(
+        f"exposure_s {self.exposure_s} must be shorter than the frame period "
+        f"{1.0 / self.camera_fps:.4f} s (camera_fps {self.camera_fps})"
+      )
     if not 1 <= self.jpeg_quality <= 100:
       raise ValueError(f"jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
     if self.clock_offset_s is not None and not math.isfinite(self.clock_offset_s):
@@ -118,6 +134,12 @@ class SimRobotConfig:
       mass_range_g=self.mass_range_g,
       grip_latency_s=self.grip_latency_s,
     )
+
+
+EXPOSURE_STEP_MM = 0.5
+"""Travel between the instants an exposure is rendered at (0.7 px on the default camera,
+under its 0.9 px optical blur)."""
+EXPOSURE_MAX_SAMPLES = 16
 
 
 class Renderer:
@@ -149,16 +171,20 @@ class Renderer:
       self._pos = self._neg = None
     self.render(0.0)  # the first frame builds the distortion map (~0.1 s): not mid-trial
 
-  def render(self, object_mm: float, marker: bool = True) -> np.ndarray:
-    """A frame with the object at ``object_mm``; past the palm's end it has fallen off (and
-    would reach behind the camera), so only the palm is drawn."""
-    plates, _ = self.scene.plates(object_mm if math.isfinite(object_mm) else 0.0)
-    on_palm = math.isfinite(object_mm) and abs(object_mm) <= self.scene.palm_mm[1] / 2
-    if not on_palm:
-      plates = plates[:1]  # the palm is listed first
-    elif not marker:
-      plates = plates[:-1]  # and the object marker last
-    img = S.render(self.camera, plates, self.imaging)
+  def render(self, object_mm: float | Sequence[float], marker: bool = True) -> np.ndarray:
+    """A frame with the object at ``object_mm``, or exposed over the positions of a sequence
+    (motion blur); past the palm's end it has fallen off (and would reach behind the camera),
+    so only the palm is drawn at that instant."""
+    ys = [object_mm] if np.isscalar(object_mm) else list(object_mm)
+    sets = []
+    for y in ys:
+      plates, _ = self.scene.plates(y if math.isfinite(y) else 0.0)
+      if not (math.isfinite(y) and abs(y) <= self.scene.palm_mm[1] / 2):
+        plates = plates[:1]  # the palm is listed first
+      elif not marker:
+        plates = plates[:-1]  # and the object marker last
+      sets.append(plates)
+    img = S.render_exposure(self.camera, sets, self.imaging)
     if self._pos is not None:
       w, h = self._size
       k = int(self._rng.integers(len(self._pos)))
@@ -266,7 +292,12 @@ class SimRobot:
     self._pending_frames: collections.deque = collections.deque()
     self._stop = threading.Event()
     now = self.clock()
+    # The object's recent positions (clock time, mm), for exposures that last (motion blur).
+    self._history: collections.deque = collections.deque(
+      maxlen=int(cfg.exposure_s / self.env_cfg.sim_dt) + 3
+    )
     self._t_phys = now
+    self._history.append((now, self.sim.object_mm))
     self._next_tick = now + self.env_cfg.ctrl_dt
     self._next_frame = now
     self._frame_seq = 0
@@ -302,9 +333,36 @@ class SimRobot:
     """Steps the physics in ``sim_dt`` substeps up to clock time ``t`` (never backwards)."""
     dt = self.env_cfg.sim_dt
     n = int((t - self._t_phys) / dt + 1e-9)
-    if n > 0:
+    if n <= 0:
+      return
+    if self.cfg.exposure_s <= 0:
       mujoco.mj_step(self.sim.m, self.sim.d, nstep=n)
       self._t_phys += n * dt
+      return
+    for _ in range(n):  # one substep at a time, recording where the object is
+      mujoco.mj_step(self.sim.m, self.sim.d)
+      self._t_phys += dt
+      self._history.append((self._t_phys, self.sim.object_mm))
+
+  def _exposed_positions(self, t: float) -> list[float]:
+    """The object's positions (mm) at evenly spaced instants of the exposure ending at ``t``:
+    about one per ``EXPOSURE_STEP_MM`` of travel, at most ``EXPOSURE_MAX_SAMPLES``; before the
+    trial's reset, where it was placed. An object that stays put gives one position."""
+    e = self.cfg.exposure_s
+    if e <= 0:
+      return [self.sim.object_mm]
+    ts, ys = (np.array(v) for v in zip(*self._history, strict=True))
+    if not np.isfinite(ys).all():
+      return [math.nan]
+    span = np.interp([t - e, t], ts, ys)
+    inside = ys[(ts > t - e) & (ts < t)]
+    travel = max(span.max(), inside.max(initial=-np.inf)) - min(
+      span.min(), inside.min(initial=np.inf)
+    )
+    k = int(min(EXPOSURE_MAX_SAMPLES, max(1, math.ceil(travel / EXPOSURE_STEP_MM) + 1)))
+    if k == 1:
+      return [float(span[1])]
+    return [float(y) for y in np.interp(t - e + (np.arange(k) + 0.5) * (e / k), ts, ys)]
 
   def _finite(self) -> bool:
     d = self.sim.d
@@ -353,6 +411,8 @@ class SimRobot:
       mujoco.mj_forward(sim.m, sim.d)
     self._reset_state()
     self._t_phys = now
+    self._history.clear()
+    self._history.append((now, sim.object_mm))
     self._next_tick = now + self.env_cfg.ctrl_dt
     self._trial = TrialTruth(
       trial=self.counts["resets"],
@@ -436,13 +496,15 @@ class SimRobot:
     if not fresh or self._cam is None:
       return
     self._advance_to(t)
-    y = self.sim.object_mm if self._finite() else math.nan
+    ys = self._exposed_positions(t) if self._finite() else [math.nan]
     try:
-      img = self.renderer.render(y, marker=self.marker_visible)
+      img = self.renderer.render(ys, marker=self.marker_visible)
     except (ValueError, cv2.error):  # a frame lost, as a camera loses one; the loop goes on
       self.counts["render_errors"] += 1
       return
-    body = run.encode_frame(img, self._frame_seq, t, self.cfg.jpeg_quality)
+    # Stamped at the exposure's middle: the instant a smeared marker's centre shows.
+    t_capture = t - self.cfg.exposure_s / 2
+    body = run.encode_frame(img, self._frame_seq, t_capture, self.cfg.jpeg_quality)
     self._frame_seq += 1
     self.counts["frames_rendered"] += 1
     self._pending_frames.append((t + self.cfg.camera_latency_s, body))
@@ -554,9 +616,15 @@ def _check_flags(args) -> None:
     ("--command-timeout-s", args.command_timeout_s, ">"),
     ("--camera-latency-ms", args.camera_latency_ms, ">="),
     ("--noise-sigma", args.noise_sigma, ">="),
+    ("--exposure-ms", args.exposure_ms, ">="),
   ):
     if not (math.isfinite(v) and (v > 0 if low == ">" else v >= 0)):
       raise ValueError(f"{flag} must be a finite number {low} 0, got {v}")
+  if args.exposure_ms >= 1000.0 / args.camera_fps:
+    raise ValueError(
+      f"--exposure-ms must be shorter than the frame period {1000.0 / args.camera_fps:.1f} ms "
+      f"(--camera-fps {args.camera_fps}), got {args.exposure_ms}"
+    )
   if not 1 <= args.jpeg_quality <= 100:
     raise ValueError(f"--jpeg-quality must be in [1, 100], got {args.jpeg_quality}")
   if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s >= 0):
@@ -592,6 +660,9 @@ def main(argv: Sequence[str] | None = None) -> int:
   p.add_argument("--camera-latency-ms", type=float, default=30.0)
   p.add_argument("--jpeg-quality", type=int, default=85)
   p.add_argument("--noise-sigma", type=float, default=2.5)
+  p.add_argument(
+    "--exposure-ms", type=float, default=0.0, help="shutter open time (motion blur; default 0)"
+  )
   p.add_argument("--command-timeout-s", type=float, default=0.5)
   p.add_argument("--frame-loss", type=float, default=0.0, help="camera datagram loss probability")
   p.add_argument("--seed", type=int, default=0)
@@ -625,6 +696,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       camera_latency_s=args.camera_latency_ms / 1000.0,
       jpeg_quality=args.jpeg_quality,
       noise_sigma=args.noise_sigma,
+      exposure_s=args.exposure_ms / 1000.0,
       command_timeout_s=args.command_timeout_s,
     )
     clock = run.ScaledClock(args.realtime_factor)

@@ -318,7 +318,37 @@ def render(
 
   ``rng`` draws the pixel noise; None means a Generator seeded with 0.
   """
+  return render_exposure(camera, [plates], imaging, rng)
+
+
+def render_exposure(
+  camera: CameraCalibration,
+  plate_sets: Sequence[Sequence[Plate]],
+  imaging: Imaging = Imaging(),
+  rng: np.random.Generator | None = None,
+) -> np.ndarray:
+  """One frame exposed over the scenes ``plate_sets`` (the instants of the shutter's opening).
+
+  The sensor integrates light, so the reflectance images are averaged before lighting, optics,
+  noise and quantization: a moving edge smears over the distance it travels in the exposure
+  (motion blur), while what stays still stays sharp. One set is an instantaneous exposure, the
+  same frame as ``render``.
+  """
+  if not plate_sets:
+    raise ValueError("an exposure needs at least one scene (plate set), got none")
   rng = np.random.default_rng(0) if rng is None else rng
+  refl = _reflectance(camera, plate_sets[0], imaging)
+  for plates in plate_sets[1:]:
+    refl += _reflectance(camera, plates, imaging)
+  if len(plate_sets) > 1:
+    refl *= 1.0 / len(plate_sets)
+  return finish(refl, imaging, rng)
+
+
+def _reflectance(
+  camera: CameraCalibration, plates: Sequence[Plate], imaging: Imaging
+) -> np.ndarray:
+  """The scene's reflectance seen through ``camera``, float32 ``[H, W]`` in [0, 1]."""
   ss = int(imaging.supersample)
   if ss < 1:
     raise ValueError(f"supersample must be >= 1, got {ss}")
@@ -378,8 +408,7 @@ def render(
     np.copyto(roi, warped, where=mask > 0)
   fine = cv2.remap(canvas, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
   w, h = camera.image_size
-  refl = cv2.resize(fine.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) / 255.0
-  return finish(refl, imaging, rng)
+  return cv2.resize(fine.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) / 255.0
 
 
 def finish(reflectance: np.ndarray, imaging: Imaging, rng: np.random.Generator) -> np.ndarray:
