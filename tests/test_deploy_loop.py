@@ -387,8 +387,8 @@ def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead, exposure_s):
   # The accel model (lead 0.15 s, the fingers' closing time): 20 of 20 idle (0.2-7.3 mm),
   # 10 of 12 beside a busy core (both misses short, 10.1 and 11.8 mm). With a 20 ms exposure the
   # sliding marker smears (up to 5 px at 166 mm/s) and frames are stamped at its middle; that
-  # trial runs at half real time, as docs/DEPLOY_LOOP.md advises: at real time the robot's
-  # rendering of the blur delays its ticks (the bench: 0.91 against 0.98 at 10 ms), and here it
+  # trial runs at half real time, as docs/DEPLOY_LOOP.md advises: at real time exposures ended
+  # shorter on the bench (0.91-0.95 against 0.98 at 10 ms, cause not established), and here it
   # missed all 3 tries once in a full run of this file.
   cfg = run.ControllerConfig(**{**FAST, "grip_lead_s": lead, "grip_model": model})
   robot_cfg = simrobot.SimRobotConfig(exposure_s=exposure_s)

@@ -250,6 +250,13 @@ def test_an_exposure_is_the_mean_of_its_instants_and_smears_only_what_moves():
   assert np.abs(frame[still] - instants[0][still]).max() <= 1.0
   # What moved is smeared: far from the middle instant's frame where the object's edges passed.
   assert np.abs(frame - instants[4])[~still].mean() > 5.0
+  # Exactly the mean of the instants' reflectance, although only the moving plates' window is
+  # re-rendered after the first instant (with supersampling too).
+  for imaging in (clean, S.Imaging(noise_sigma=0.0, blur_sigma_px=0.9, supersample=3)):
+    sets = [scene.plates(y)[0] for y in ys]
+    mean = np.mean([S._reflectance(CAM, p, imaging) for p in sets], axis=0)
+    reference = S.finish(mean, imaging, np.random.default_rng(0))
+    assert np.array_equal(S.render_exposure(CAM, sets, imaging), reference)
   assert S.render_exposure(CAM, [scene.plates(10.0)[0]], clean).tobytes() == (
     S.render_hand(CAM, scene, 10.0, clean)[0].tobytes()
   )

@@ -338,17 +338,70 @@ def render_exposure(
     raise ValueError("an exposure needs at least one scene (plate set), got none")
   rng = np.random.default_rng(0) if rng is None else rng
   refl = _reflectance(camera, plate_sets[0], imaging)
-  for plates in plate_sets[1:]:
-    refl += _reflectance(camera, plates, imaging)
   if len(plate_sets) > 1:
-    refl *= 1.0 / len(plate_sets)
+    # Only what moves changes between the instants: outside the moving plates' window every
+    # instant is the first, so the mean is taken inside it (the same frame, a fraction of the
+    # work: the remap of the whole canvas is most of a frame's cost).
+    x0, y0, x1, y1 = window = _moving_window(camera, plate_sets)
+    if x1 > x0 and y1 > y0:
+      acc = refl[y0:y1, x0:x1].copy()
+      for plates in plate_sets[1:]:
+        acc += _reflectance(camera, plates, imaging, window)
+      refl[y0:y1, x0:x1] = acc * (1.0 / len(plate_sets))
   return finish(refl, imaging, rng)
 
 
+def _same_plate(a: Plate, b: Plate) -> bool:
+  if a is b:
+    return True
+  if (a.width_mm, a.height_mm, a.reflectance) != (b.width_mm, b.height_mm, b.reflectance):
+    return False
+  if not np.array_equal(a.T_cam_plate, b.T_cam_plate):
+    return False
+  if a.texture is None or b.texture is None:
+    return a.texture is b.texture
+  return a.texture is b.texture or np.array_equal(a.texture, b.texture)
+
+
+def _moving_window(
+  camera: CameraCalibration, plate_sets: Sequence[Sequence[Plate]]
+) -> tuple[int, int, int, int]:
+  """Output pixels ``(x0, y0, x1, y1)`` holding every plate that differs between the sets, at
+  every instant (projected corners, with distortion, plus a margin); the whole frame when the
+  sets differ in their number of plates."""
+  w, h = camera.image_size
+  first = plate_sets[0]
+  if any(len(p) != len(first) for p in plate_sets):
+    return 0, 0, w, h
+  moving = [
+    i for i in range(len(first)) if not all(_same_plate(first[i], p[i]) for p in plate_sets)
+  ]
+  if not moving:
+    return 0, 0, 0, 0
+  pts = np.concatenate(
+    [
+      project_points(camera, np.asarray(p[i].T_cam_plate, float), plate_corners(p[i]))
+      for p in plate_sets
+      for i in moving
+    ]
+  )
+  if not np.isfinite(pts).all():
+    return 0, 0, w, h
+  # 4 px: the bilinear taps and a distorted edge's bulge between its corners (a few tenths of
+  # a pixel on these cameras).
+  lo = np.floor(pts.min(axis=0)).astype(int) - 4
+  hi = np.ceil(pts.max(axis=0)).astype(int) + 5
+  return max(lo[0], 0), max(lo[1], 0), min(hi[0], w), min(hi[1], h)
+
+
 def _reflectance(
-  camera: CameraCalibration, plates: Sequence[Plate], imaging: Imaging
+  camera: CameraCalibration,
+  plates: Sequence[Plate],
+  imaging: Imaging,
+  window: tuple[int, int, int, int] | None = None,
 ) -> np.ndarray:
-  """The scene's reflectance seen through ``camera``, float32 ``[H, W]`` in [0, 1]."""
+  """The scene's reflectance seen through ``camera``, float32 ``[H, W]`` in [0, 1]; with
+  ``window`` (output pixels ``x0, y0, x1, y1``), only that part of it."""
   ss = int(imaging.supersample)
   if ss < 1:
     raise ValueError(f"supersample must be >= 1, got {ss}")
@@ -406,8 +459,12 @@ def _reflectance(
     mask = np.zeros_like(warped)
     cv2.fillConvexPoly(mask, poly, 255, cv2.LINE_8, 8)
     np.copyto(roi, warped, where=mask > 0)
-  fine = cv2.remap(canvas, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
   w, h = camera.image_size
+  if window is not None:
+    x0, y0, x1, y1 = window
+    w, h = x1 - x0, y1 - y0
+    mx, my = mx[y0 * ss : y1 * ss, x0 * ss : x1 * ss], my[y0 * ss : y1 * ss, x0 * ss : x1 * ss]
+  fine = cv2.remap(canvas, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
   return cv2.resize(fine.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) / 255.0
 
 
