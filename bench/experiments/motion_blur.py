@@ -1,43 +1,150 @@
 """The marker estimate of a sliding object against the camera's exposure time (motion blur).
 
   python bench/experiments/motion_blur.py [--frames 100] [--speeds 0,100,200,400]
-    [--exposures-ms 0,5,10,20,30] [--out bench/results/motion_blur_cpu.json]
+    [--exposures-ms 0,5,10,20,30] [--accel-mm-s2 700] [--out bench/results/motion_blur_cpu.json]
 
 The simulated robot's camera and scene (``simrobot.Renderer``: the default hand scene, 0.9 px
-optical blur, noise 2.5 grey levels), each frame exposed over the object's positions while it
-slides at a constant speed (``simrobot.EXPOSURE_STEP_MM`` apart, as the robot renders them),
-JPEG-encoded at the robot's quality and decoded, then estimated as the controller does
-(``run.MarkerSetup.from_scene(...).estimator``). The truth is the position at the exposure's
-middle, the instant the robot stamps. The same random positions (-50 to 50 mm) in every cell.
-Prints detection rate and error per speed x exposure.
+optical blur, noise 2.5 grey levels), each frame exposed over the object's positions at
+``simrobot.exposure_times`` (as the robot renders them), JPEG-encoded at the robot's quality
+and decoded, then estimated as the controller does (``run.MarkerSetup.from_scene(...)
+.estimator``). The truth is the position at the exposure's middle, the instant the robot
+stamps. Three tables:
+
+- constant speed: detection rate and error per speed x exposure, the same random positions
+  (-50 to 50 mm) in every cell;
+- constant acceleration from rest (the slide's start): the error of 20 frames whose middles
+  are 0-190 ms after the start, per exposure;
+- rendering cost on one thread: ``simrobot.Renderer.render`` of 1-16 instants over 4 mm, and
+  the same frames rendered whole at every instant (the reference the windowed rendering of
+  ``synthetic.render_exposure`` equals), 30 calls each, plus the physics' step taken one
+  substep at a time (as an exposure's history needs) against ``nstep``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import pathlib
 import sys
+import time
 
 import cv2
+import mujoco
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2]))
 
+from regrasp_mjx import io  # noqa: E402
+from regrasp_mjx.config import EnvConfig  # noqa: E402
 from regrasp_mjx.deploy import run, simrobot  # noqa: E402
 from regrasp_mjx.deploy import synthetic as S  # noqa: E402
+from regrasp_mjx.sim import RegraspSim  # noqa: E402
 
 
-def exposure_positions(y_mid: float, speed_mm_s: float, exposure_s: float) -> list[float]:
-  """Evenly spaced positions over the exposure centred on ``y_mid`` (as ``SimRobot`` samples)."""
-  travel = abs(speed_mm_s) * exposure_s
-  k = int(
-    min(simrobot.EXPOSURE_MAX_SAMPLES, max(1, math.ceil(travel / simrobot.EXPOSURE_STEP_MM) + 1))
+def _estimate(renderer, estimator, ys, quality: int):
+  ok, jpg = cv2.imencode(".jpg", renderer.render(list(ys)), [cv2.IMWRITE_JPEG_QUALITY, quality])
+  return estimator.estimate(cv2.imdecode(jpg, cv2.IMREAD_GRAYSCALE))
+
+
+def _ms_per_call(fn, n: int = 30) -> float:
+  fn()
+  t = time.perf_counter()
+  for _ in range(n):
+    fn()
+  return (time.perf_counter() - t) / n * 1e3
+
+
+def constant_speed(renderer, estimator, ys, speeds, exposures, px_per_mm, quality) -> list:
+  rows = []
+  for v in speeds:
+    for e in exposures:
+      errs = []
+      for y in ys:
+        # Positions at the robot's instants of an exposure ending at e, centred on y at e / 2.
+        ts = simrobot.exposure_times(e, e, abs(v) * e)
+        est = _estimate(renderer, estimator, y + v * (ts - e / 2), quality)
+        if est.detected:
+          errs.append(est.position_mm - float(y))
+      a = np.abs(errs)
+      r = {
+        "speed_mm_s": v,
+        "exposure_ms": e * 1000.0,
+        "smear_px": v * e * px_per_mm,
+        "detection_rate": len(errs) / len(ys),
+        "mean_abs_mm": float(a.mean()) if errs else math.nan,
+        "p95_abs_mm": float(np.percentile(a, 95)) if errs else math.nan,
+        "bias_mm": float(np.mean(errs)) if errs else math.nan,
+      }
+      rows.append(r)
+      print(
+        f"{v:6.0f} mm/s {r['exposure_ms']:5.1f} ms  smear {r['smear_px']:5.1f} px  "
+        f"detected {r['detection_rate']:.2f}  |err| mean {r['mean_abs_mm']:.2f} "
+        f"p95 {r['p95_abs_mm']:.2f}  bias {r['bias_mm']:+.2f} mm",
+        flush=True,
+      )
+  return rows
+
+
+def constant_acceleration(renderer, estimator, accel, exposures, quality) -> list:
+  def y(t):
+    return -0.5 * accel * np.maximum(t, 0.0) ** 2
+
+  rows = []
+  for e in exposures:
+    errs = []
+    for mid in np.arange(20) * 0.01:
+      t_end = mid + e / 2
+      ts = simrobot.exposure_times(t_end, e, abs(y(t_end) - y(t_end - e)))
+      est = _estimate(renderer, estimator, y(ts), quality)
+      errs.append(est.position_mm - float(y(mid)) if est.detected else math.nan)
+    a = np.abs(errs)
+    rows.append(
+      {
+        "exposure_ms": e * 1000.0,
+        "max_abs_mm": float(np.nanmax(a)),
+        "missed": int(np.isnan(a).sum()),
+      }
+    )
+    print(
+      f"accel {accel:g} mm/s2, {e * 1000:5.1f} ms: |err| max {rows[-1]['max_abs_mm']:.2f} mm, missed {rows[-1]['missed']} of 20",
+      flush=True,
+    )
+  return rows
+
+
+def timing(renderer, camera, scene) -> dict:
+  out = {"render_ms": {}, "render_whole_ms": {}}
+  imaging = renderer.imaging
+  for k in (1, 2, 4, 8, 16):
+    ys = np.linspace(10.0, 14.0, k)
+    sets = [scene.plates(float(v))[0] for v in ys]
+
+    def whole(sets=sets):
+      refl = np.mean([S._reflectance(camera, p, imaging) for p in sets], axis=0)
+      return S.finish(refl, imaging, np.random.default_rng(0))
+
+    out["render_ms"][k] = _ms_per_call(lambda ys=ys: renderer.render(list(ys)))
+    out["render_whole_ms"][k] = _ms_per_call(whole)
+    print(
+      f"render {k:2d} instants: {out['render_ms'][k]:5.1f} ms (each instant whole: "
+      f"{out['render_whole_ms'][k]:5.1f} ms)",
+      flush=True,
+    )
+  sim = RegraspSim(EnvConfig(), 0)
+  sim.reset(goal_mm=40.0)
+  t = time.perf_counter()
+  mujoco.mj_step(sim.m, sim.d, nstep=1000)
+  out["step_nstep_us"] = (time.perf_counter() - t) * 1e3
+  t = time.perf_counter()
+  for _ in range(1000):
+    mujoco.mj_step(sim.m, sim.d)
+    _ = sim.object_mm
+  out["step_single_us"] = (time.perf_counter() - t) * 1e3
+  print(
+    f"physics: {out['step_single_us']:.1f} us a substep one at a time (reading the object), "
+    f"{out['step_nstep_us']:.1f} us with nstep (1,000 substeps)"
   )
-  if k == 1:
-    return [y_mid]
-  return [y_mid + speed_mm_s * exposure_s * ((i + 0.5) / k - 0.5) for i in range(k)]
+  return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -45,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--frames", type=int, default=100)
   p.add_argument("--speeds", default="0,100,200,400", help="mm/s")
   p.add_argument("--exposures-ms", default="0,5,10,20,30")
+  p.add_argument("--accel-mm-s2", type=float, default=700.0)
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", default="bench/results/motion_blur_cpu.json")
   args = p.parse_args(argv)
@@ -60,50 +168,20 @@ def main(argv: list[str] | None = None) -> int:
   T_cam_palm = S.invert_T(scene.T_palm_cam())
   px = S.project_points(camera, T_cam_palm, np.array([[0, 0, 30.0], [0, 1, 30.0]]))
   px_per_mm = float(np.linalg.norm(px[1] - px[0]))
-  rows = []
-  for v in speeds:
-    for e in exposures:
-      errs, det = [], 0
-      for y in ys:
-        img = renderer.render(exposure_positions(float(y), v, e))
-        ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
-        est = estimator.estimate(cv2.imdecode(jpg, cv2.IMREAD_GRAYSCALE))
-        if est.detected:
-          det += 1
-          errs.append(est.position_mm - float(y))
-      a = np.abs(errs)
-      rows.append(
-        {
-          "speed_mm_s": v,
-          "exposure_ms": e * 1000.0,
-          "smear_px": v * e * px_per_mm,
-          "detection_rate": det / len(ys),
-          "mean_abs_mm": float(a.mean()) if det else math.nan,
-          "p95_abs_mm": float(np.percentile(a, 95)) if det else math.nan,
-          "bias_mm": float(np.mean(errs)) if det else math.nan,
-        }
-      )
-      r = rows[-1]
-      print(
-        f"{v:6.0f} mm/s {r['exposure_ms']:5.1f} ms  smear {r['smear_px']:5.1f} px  "
-        f"detected {r['detection_rate']:.2f}  |err| mean {r['mean_abs_mm']:.2f} "
-        f"p95 {r['p95_abs_mm']:.2f}  bias {r['bias_mm']:+.2f} mm",
-        flush=True,
-      )
   out = {
     "frames": args.frames,
     "seed": args.seed,
     "px_per_mm": px_per_mm,
     "jpeg_quality": quality,
-    "command": "python " + " ".join(["bench/experiments/motion_blur.py", *(argv or sys.argv[1:])]),
-    "rows": rows,
+    "command": " ".join(["python", "bench/experiments/motion_blur.py", *(argv or sys.argv[1:])]),
+    "rows": constant_speed(renderer, estimator, ys, speeds, exposures, px_per_mm, quality),
+    "acceleration": constant_acceleration(
+      renderer, estimator, args.accel_mm_s2, exposures, quality
+    ),
+    "timing": timing(renderer, camera, scene),
   }
-  path = pathlib.Path(args.out)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  tmp = path.with_suffix(path.suffix + ".tmp")
-  tmp.write_text(json.dumps(out, indent=1))
-  tmp.replace(path)
-  print(f"px per mm of travel {px_per_mm:.2f}; wrote {path}")
+  io.atomic_write_json(args.out, out)
+  print(f"px per mm of travel {px_per_mm:.2f}; wrote {args.out}")
   return 0
 
 

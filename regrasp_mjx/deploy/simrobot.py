@@ -142,6 +142,16 @@ under its 0.9 px optical blur)."""
 EXPOSURE_MAX_SAMPLES = 16
 
 
+def exposure_times(t_end: float, exposure_s: float, travel_mm: float) -> np.ndarray:
+  """The instants an exposure of ``exposure_s`` ending at ``t_end`` is rendered at: evenly
+  spaced (each the middle of its share of the shutter time), one per ``EXPOSURE_STEP_MM`` of
+  ``travel_mm`` plus one, at most ``EXPOSURE_MAX_SAMPLES``; one, ``t_end``, for no travel."""
+  k = int(min(EXPOSURE_MAX_SAMPLES, max(1, math.ceil(travel_mm / EXPOSURE_STEP_MM) + 1)))
+  if k == 1:
+    return np.array([t_end])
+  return t_end - exposure_s + (np.arange(k) + 0.5) * (exposure_s / k)
+
+
 class Renderer:
   """The hand camera: noiseless ``synthetic`` frames plus noise from a pre-drawn bank."""
 
@@ -345,24 +355,17 @@ class SimRobot:
       self._history.append((self._t_phys, self.sim.object_mm))
 
   def _exposed_positions(self, t: float) -> list[float]:
-    """The object's positions (mm) at evenly spaced instants of the exposure ending at ``t``:
-    about one per ``EXPOSURE_STEP_MM`` of travel, at most ``EXPOSURE_MAX_SAMPLES``; before the
-    trial's reset, where it was placed. An object that stays put gives one position."""
+    """The object's positions (mm) at the ``exposure_times`` of the exposure ending at ``t``,
+    from the physics' history; before the trial's reset, where it was placed."""
     e = self.cfg.exposure_s
     if e <= 0:
       return [self.sim.object_mm]
     ts, ys = (np.array(v) for v in zip(*self._history, strict=True))
     if not np.isfinite(ys).all():
       return [math.nan]
-    span = np.interp([t - e, t], ts, ys)
-    inside = ys[(ts > t - e) & (ts < t)]
-    travel = max(span.max(), inside.max(initial=-np.inf)) - min(
-      span.min(), inside.min(initial=np.inf)
-    )
-    k = int(min(EXPOSURE_MAX_SAMPLES, max(1, math.ceil(travel / EXPOSURE_STEP_MM) + 1)))
-    if k == 1:
-      return [float(span[1])]
-    return [float(y) for y in np.interp(t - e + (np.arange(k) + 0.5) * (e / k), ts, ys)]
+    inside = (ts > t - e) & (ts < t)
+    travel = np.ptp(np.concatenate([np.interp([t - e, t], ts, ys), ys[inside]]))
+    return [float(y) for y in np.interp(exposure_times(t, e, travel), ts, ys)]
 
   def _finite(self) -> bool:
     d = self.sim.d

@@ -176,16 +176,27 @@ def marker_plate(
   dictionary: int = ARUCO_DICT,
 ) -> Plate:
   """An ArUco marker or a QR code of side ``size_mm`` on a white plate (default margin 1/6 side)."""
+  if plate_mm is None:
+    plate_mm = (size_mm * 4 / 3, size_mm * 4 / 3)
+  tex, w, h = _marker_texture(kind, marker_id, payload, float(size_mm), tuple(plate_mm), dictionary)
+  return Plate(np.asarray(T_cam_marker, float), w, h, tex)
+
+
+@functools.lru_cache(maxsize=16)
+def _marker_texture(
+  kind: str, marker_id: int, payload: str, size_mm: float, plate_mm: tuple, dictionary: int
+) -> tuple[np.ndarray, float, float]:
+  """The mounted pattern, read-only and made once: a scene places the same marker at every
+  frame and at every instant of an exposure."""
   if kind == "aruco":
     pattern = aruco_pattern(marker_id, dictionary)
   elif kind == "qr":
     pattern = qr_pattern(payload)
   else:
     raise ValueError(f"marker kind must be 'aruco' or 'qr', got {kind!r}")
-  if plate_mm is None:
-    plate_mm = (size_mm * 4 / 3, size_mm * 4 / 3)
   tex, w, h = _mount(pattern, size_mm, plate_mm)
-  return Plate(np.asarray(T_cam_marker, float), w, h, tex)
+  tex.flags.writeable = False
+  return tex, w, h
 
 
 def chessboard_texture(
