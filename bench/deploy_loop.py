@@ -20,7 +20,11 @@ spent descheduled) and as wall time. Results go to ``--out`` as JSON, with the l
 
 ``--exposure-ms`` (comma-separated) repeats the headline for each camera exposure time: the
 robot averages each frame over the object's positions while the shutter is open (motion blur)
-and stamps it at the exposure's middle; the grid uses the first.
+and stamps it at the exposure's middle; the grid uses the first. ``--readout-ms`` (comma-separated)
+repeats it for each rolling-shutter readout time (top row to bottom row; the robot exposes the
+rows one after another and stamps the frame at its middle row), the controller told the same
+readout (``--readout-s``, each detection timed at its marker's row) unless
+``--no-readout-correction``; the grid uses the first.
 
 ``--realtime-factor`` runs both processes on a clock that many times faster than the wall.
 Compute (rendering, JPEG, estimation) and any time a process waits for a CPU take fixed wall
@@ -70,15 +74,18 @@ def run_cell(
   lead: float,
   work: pathlib.Path,
   exposure_ms: float = 0.0,
+  readout_ms: float = 0.0,
 ) -> dict:
   """One configuration: ``trials`` trials; returns rates, errors and loop-time statistics."""
   work.mkdir(parents=True, exist_ok=True)
   pin = args.pin
   k = args.realtime_factor
   # The marker is up to a frame period plus the latency (plus processing) old just before each
-  # new frame (a frame is stamped at its exposure's middle); a hold time below that holds the
-  # wrist on every frame.
-  hold_s = args.hold_s or max(0.1, 1.0 / fps + (latency_ms + exposure_ms / 2) / 1000.0 + 0.03)
+  # new frame (a frame is stamped at its middle row's exposure middle); a hold time below that
+  # holds the wrist on every frame.
+  age_ms = latency_ms + (exposure_ms + readout_ms) / 2
+  hold_s = args.hold_s or max(0.1, 1.0 / fps + age_ms / 1000.0 + 0.03)
+  readout_s = 0.0 if args.no_readout_correction else readout_ms / 1000.0
   robot_cmd = [
     sys.executable,
     "-m",
@@ -89,6 +96,7 @@ def run_cell(
     f"--camera-fps={fps}",
     f"--camera-latency-ms={latency_ms}",
     f"--exposure-ms={exposure_ms}",
+    f"--readout-ms={readout_ms}",
     f"--seed={args.seed}",
     f"--realtime-factor={k}",
     f"--write-setup={work}",
@@ -131,6 +139,7 @@ def run_cell(
       f"--grip-lead-s={lead}",
       f"--grip-model={args.grip_model}",
       f"--fit-frames={args.fit_frames}",
+      f"--readout-s={readout_s}",
       f"--realtime-factor={k}",
       "--reset-after-stop",
     ]
@@ -161,6 +170,8 @@ def run_cell(
     "fps": fps,
     "latency_ms": latency_ms,
     "exposure_ms": exposure_ms,
+    "readout_ms": readout_ms,
+    "controller_readout_s": readout_s,
     "grip_lead_s": lead,
     "grip_model": args.grip_model,
     "fit_frames": args.fit_frames,
@@ -242,6 +253,17 @@ def main(argv: list[str] | None = None) -> int:
     default="0",
     help="headline exposure times (motion blur), comma-separated; the grid uses the first",
   )
+  p.add_argument(
+    "--readout-ms",
+    default="0",
+    help="headline rolling-shutter readout times, comma-separated (0: a global shutter); the "
+    "grid uses the first",
+  )
+  p.add_argument(
+    "--no-readout-correction",
+    action="store_true",
+    help="do not tell the controller the readout (its detections keep the frames' stamps)",
+  )
   p.add_argument("--grid-fps", default="15,30,60")
   p.add_argument("--grid-latency-ms", default="0,30,60")
   p.add_argument("--grid-trials", type=int, default=10, help="per cell; 0 skips the grid")
@@ -293,22 +315,24 @@ def main(argv: list[str] | None = None) -> int:
   }
   with tempfile.TemporaryDirectory() as tmp:
     tmp = pathlib.Path(args.keep) if args.keep else pathlib.Path(tmp)
-    exposures = _floats(args.exposure_ms)
-    headline = [(e, lead) for e in exposures for lead in leads] if args.trials > 0 else []
-    for exposure, lead in headline:
+    exposures, readouts = _floats(args.exposure_ms), _floats(args.readout_ms)
+    headline = [(e, r, lead) for e in exposures for r in readouts for lead in leads]
+    for exposure, readout, lead in headline if args.trials > 0 else []:
       c = run_cell(
         args,
         fps=args.camera_fps,
         latency_ms=args.camera_latency_ms,
         trials=args.trials,
         lead=lead,
-        work=tmp / f"headline_{exposure}_{lead}",
+        work=tmp / f"headline_{exposure}_{readout}_{lead}",
         exposure_ms=exposure,
+        readout_ms=readout,
       )
       result["headline"].append(c)
       print(
         f"grip lead {lead:g} s ({args.grip_model}), {args.camera_fps:g} fps, {args.camera_latency_ms:g} ms, "
-        f"exposure {exposure:g} ms: "
+        f"exposure {exposure:g} ms, readout {readout:g} ms"
+        f"{' (not corrected)' if readout and args.no_readout_correction else ''}: "
         f"success {c['true_success']:.2f} (controller's estimate {c['success']:.2f}, "
         f"gripped {c['gripped']:.2f}) over {c['trials']} trials; final error median "
         f"{c['true_final_error_mm_median']:.1f} mm, overshoot mean {c['true_overshoot_mm_mean']:.1f} "
@@ -332,6 +356,7 @@ def main(argv: list[str] | None = None) -> int:
               lead=lead,
               work=tmp / f"grid_{lead}_{fps}_{lat}",
               exposure_ms=exposures[0],
+              readout_ms=readouts[0],
             )
             result["grid"].append(c)
             print(

@@ -169,6 +169,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
       "--return-timeout-s: return_timeout_s must be finite and >= 0, got nan",
     ),
     (deploy_with(grip_lead_s="nan"), "--grip-lead-s: grip_lead_s must be finite and >= 0, got nan"),
+    (deploy_with(readout_s="inf"), "--readout-s: readout_s must be finite and >= 0, got inf"),
     (deploy_with(i_limit="-1"), "--i-limit: i_limit_rad must be finite and >= 0, got -1.0"),
     (deploy_with(robot=nohost + ":5"), f"--robot {nohost}:5: cannot resolve host '{nohost}'"),
     (deploy_with(robot="nocolon"), "--robot: expected HOST:PORT, got 'nocolon'"),
@@ -192,6 +193,11 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (
       sim + ["--exposure-ms", "40"],
       "--exposure-ms must be shorter than the frame period 33.3 ms (--camera-fps 30.0), got 40.0",
+    ),
+    (sim + ["--readout-ms", "-1"], "--readout-ms must be a finite number >= 0, got -1.0"),
+    (
+      sim + ["--readout-ms", "50"],
+      "--readout-ms must be shorter than the frame period 33.3 ms (--camera-fps 30.0), got 50.0",
     ),
     (sim + ["--duration-s", "nan"], "--duration-s must be a finite number >= 0"),
     (sim + ["--host", unbindable], (f"--host {unbindable} --port 0", cannot_bind)),

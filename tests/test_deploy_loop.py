@@ -37,6 +37,7 @@ import pytest
 from regrasp_mjx import demos, expert
 from regrasp_mjx.config import EnvConfig
 from regrasp_mjx.deploy import link, protocol, run, simrobot, teleop
+from regrasp_mjx.deploy import synthetic as S
 from regrasp_mjx.deploy.policy import load_policy
 from regrasp_mjx.sim import RegraspSim
 
@@ -199,7 +200,7 @@ def test_an_exposure_samples_the_slide_over_its_shutter_time():
   cfg = simrobot.SimRobotConfig(exposure_s=0.02)
   with contextlib.closing(simrobot.SimRobot(cfg, camera_bind=None)) as robot:
     sim, t0 = robot.sim, robot._t_phys
-    assert robot._exposed_positions(t0) == [sim.object_mm]
+    assert robot._exposed_positions(t0) == ([sim.object_mm], None)
     sim.d.qpos[sim.ids.wrist_qpos] = sim.d.ctrl[sim.ids.wrist_act] = 0.6  # well past stiction
     mujoco.mj_forward(sim.m, sim.d)
     trace = []
@@ -207,7 +208,8 @@ def test_an_exposure_samples_the_slide_over_its_shutter_time():
       robot._advance_to(t0 + i * 0.004)
       trace.append((robot._t_phys, sim.object_mm))
     t = robot._t_phys
-    ys = robot._exposed_positions(t)
+    ys, weights = robot._exposed_positions(t)
+    assert weights is None  # a global shutter
     ts_, ys_ = np.array(trace).T
     span = abs(np.interp(t, ts_, ys_) - np.interp(t - 0.02, ts_, ys_))
     assert span > 2.0  # sliding, so several instants
@@ -217,6 +219,49 @@ def test_an_exposure_samples_the_slide_over_its_shutter_time():
     np.testing.assert_allclose(ys, expect, atol=1e-9)
   with pytest.raises(ValueError, match="shorter than the frame period"):
     simrobot.SimRobotConfig(exposure_s=0.04)
+
+
+def test_a_rolling_shutter_sees_the_marker_at_its_row_and_the_controller_times_it_there():
+  # 30 ms from the top row to the bottom one: the robot renders instants over the readout and
+  # weighs them per row, stamps the frame at the middle row, and the controller's
+  # detection_time moves each detection to its marker's row. The marker rides in the upper half
+  # of this camera's image (rows 30-280 of 480), so it was seen before the stamp, and at 300
+  # mm/s its position at the stamp is 1-3 mm off (measured -1.63 mm on average over -50..50
+  # mm, bench/experiments/motion_blur.py), at its row's time within 0.3 mm.
+  e, r = 0.01, 0.03  # a row's opening overlaps the previous frame's readout, as sensors do
+  cfg = simrobot.SimRobotConfig(exposure_s=e, readout_s=r)
+  with contextlib.closing(simrobot.SimRobot(cfg, camera_bind=None)) as robot:
+    sim, t0 = robot.sim, robot._t_phys
+    assert robot._exposed_positions(t0) == ([sim.object_mm], None)  # still: one instant
+    sim.d.qpos[sim.ids.wrist_qpos] = sim.d.ctrl[sim.ids.wrist_act] = 0.6
+    mujoco.mj_forward(sim.m, sim.d)
+    robot._advance_to(t0 + 0.4)
+    t = robot._t_phys
+    ys, w = robot._exposed_positions(t)
+    ts_, ys_ = np.array(robot._history).T
+    times = simrobot.shutter_times(t, e, r, abs(np.ptp(ys_[ts_ >= t - e - r])))
+    assert len(ys) == len(times) > 2 and w.shape == (480, len(ys))
+    np.testing.assert_allclose(ys, np.interp(times, ts_, ys_), atol=1e-9)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0)
+    assert times[0] == pytest.approx(t - e - r) and times[-1] == t
+  assert simrobot.capture_time(1.0, e, r) == pytest.approx(1.0 - 0.015 - 0.005)
+  with pytest.raises(ValueError, match="readout_s 0.04 must be shorter than the frame period"):
+    simrobot.SimRobotConfig(readout_s=0.04)
+  scene = S.HandScene()
+  renderer = simrobot.Renderer(scene, S.realsense_like_camera(), seed=1)
+  est = run.MarkerSetup.from_scene(scene).estimator(renderer.camera)
+  stamp, v = simrobot.capture_time(0.0, e, r), 300.0
+  for y in (-20.0, 10.0, 40.0):
+    times = simrobot.shutter_times(0.0, e, r, v * (e + r))
+    w = S.shutter_weights(times, simrobot.row_openings(0.0, e, r, 480), e)
+    img = renderer.render(list(y + v * (times - stamp)), row_weights=w)
+    mk = est.estimate(img)
+    frame = run.Frame(img, stamp, 0, 0.0)
+    t_seen = run.detection_time(frame, mk, r)
+    assert mk.detected and t_seen < stamp - 0.004, (y, t_seen)
+    assert abs(mk.position_mm - (y + v * (t_seen - stamp))) < 0.3, (y, mk.position_mm, t_seen)
+    assert abs(mk.position_mm - y) > 1.0
+    assert run.detection_time(frame, mk, 0.0) == stamp
 
 
 def test_tilt_policy_steers_to_its_tilt(tilt):

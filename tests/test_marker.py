@@ -264,6 +264,40 @@ def test_an_exposure_is_the_mean_of_its_instants_and_smears_only_what_moves():
     S.render_exposure(CAM, [], clean)
 
 
+def test_a_rolling_shutter_weighs_each_row_by_its_opening():
+  # Instants 0, 1, 2, 3 (h = 1). A row open at 0.5 for 0 s is half instant 0, half 1; open from
+  # 0 to 2 it averages the linear interpolation: (1/4, 1/2, 1/4, 0); from 1 to 3, (0, 1/4, 1/2,
+  # 1/4); from 0.5 to 1.5 the hats of 0 and 2 each cover an eighth: (1/8, 3/4, 1/8, 0).
+  t = np.arange(4.0)
+  np.testing.assert_allclose(
+    S.shutter_weights(t, np.array([0.5, 3.0]), 0.0), [[0.5, 0.5, 0, 0], [0, 0, 0, 1]]
+  )
+  w = S.shutter_weights(t, np.array([0.0, 1.0, 0.5]), 2.0)
+  np.testing.assert_allclose(w[:2], [[0.25, 0.5, 0.25, 0], [0, 0.25, 0.5, 0.25]])
+  np.testing.assert_allclose(S.shutter_weights(t, np.array([0.5]), 1.0), [[0.125, 0.75, 0.125, 0]])
+  # A still scene is the instantaneous frame whatever the weights; equal weights in every row
+  # are the global shutter's mean (to the quantization); with a slide, the rows that took the
+  # last instant show the object where the last instant's frame does.
+  scene, clean = S.HandScene(), S.Imaging(noise_sigma=0.0, blur_sigma_px=0.9)
+  h, n = CAM.image_size[1], 5
+  rng = np.random.default_rng(0)
+  w = rng.dirichlet(np.ones(n), size=h)
+  still = [scene.plates(10.0)[0]] * n
+  assert S.render_exposure(CAM, still, clean, row_weights=w).tobytes() == (
+    S.render_hand(CAM, scene, 10.0, clean)[0].tobytes()
+  )
+  sets = [scene.plates(y)[0] for y in np.linspace(6.0, 14.0, n)]
+  mean = S.render_exposure(CAM, sets, clean).astype(int)
+  even = S.render_exposure(CAM, sets, clean, row_weights=np.full((h, n), 1 / n)).astype(int)
+  assert np.abs(mean - even).max() <= 1
+  last = np.zeros((h, n))
+  last[:, -1] = 1.0
+  frame = S.render_exposure(CAM, sets, clean, row_weights=last).astype(int)
+  assert np.abs(frame - S.render_hand(CAM, scene, 14.0, clean)[0].astype(int)).max() <= 1
+  with pytest.raises(ValueError, match=r"row_weights must have shape \(480, 5\)"):
+    S.render_exposure(CAM, sets, clean, row_weights=w[:, :4])
+
+
 @pytest.mark.parametrize("travel_mm, detected", [(4.0, True), (16.0, False)])
 def test_motion_blur_reads_the_exposure_middle_until_it_hides_the_code(travel_mm, detected):
   # Measured (bench/experiments/motion_blur.py, 200 frames per cell, this camera at 1.39 px per

@@ -1,14 +1,17 @@
-"""The marker estimate of a sliding object against the camera's exposure time (motion blur).
+"""The marker estimate of a sliding object against the camera's exposure time (motion blur)
+and its rolling shutter's readout time.
 
   python bench/experiments/motion_blur.py [--frames 100] [--speeds 0,100,200,400]
-    [--exposures-ms 0,5,10,20,30] [--accel-mm-s2 700] [--out bench/results/motion_blur_cpu.json]
+    [--exposures-ms 0,5,10,20,30] [--accel-mm-s2 700] [--readouts-ms 0,10,20,30]
+    [--readout-speeds 100,200,300] [--readout-exposures-ms 0,10]
+    [--out bench/results/motion_blur_cpu.json]
 
 The simulated robot's camera and scene (``simrobot.Renderer``: the default hand scene, 0.9 px
 optical blur, noise 2.5 grey levels), each frame exposed over the object's positions at
 ``simrobot.exposure_times`` (as the robot renders them), JPEG-encoded at the robot's quality
 and decoded, then estimated as the controller does (``run.MarkerSetup.from_scene(...)
 .estimator``). The truth is the position at the exposure's middle, the instant the robot
-stamps. Three tables:
+stamps. Four tables:
 
 - constant speed: detection rate and error per speed x exposure, the same random positions
   (-50 to 50 mm) in every cell;
@@ -17,7 +20,11 @@ stamps. Three tables:
 - rendering cost on one thread: ``simrobot.Renderer.render`` of 1-16 instants over 4 mm, and
   the same frames rendered whole at every instant (the reference the windowed rendering of
   ``synthetic.render_exposure`` equals), 30 calls each, plus the physics' step taken one
-  substep at a time (as an exposure's history needs) against ``nstep``.
+  substep at a time (as an exposure's history needs) against ``nstep``;
+- rolling shutter: per speed x readout x exposure, the error against the position at the
+  frame's stamp (its middle row's time, what a controller without ``--readout-s`` uses) and at
+  ``run.detection_time`` (the marker's row), the same random positions, and the rendering time
+  of those frames (the robot renders ``simrobot.shutter_times``, weighed per row).
 """
 
 from __future__ import annotations
@@ -147,12 +154,66 @@ def timing(renderer, camera, scene) -> dict:
   return out
 
 
+def rolling_shutter(renderer, estimator, ys, speeds, readouts, exposures, quality) -> list:
+  rows = []
+  h = renderer.camera.image_size[1]
+  for e in exposures:
+    for v in speeds:
+      for r in readouts:
+        at_stamp, at_row, render_s = [], [], []
+        stamp = simrobot.capture_time(0.0, e, r)
+        for y in ys:
+          # The object passes y at the frame's stamp; the last row closes at 0.
+          times = simrobot.shutter_times(0.0, e, r, abs(v) * (e + r))
+          w = None
+          if r > 0 and len(times) > 1:
+            w = S.shutter_weights(times, simrobot.row_openings(0.0, e, r, h), e)
+          t0 = time.perf_counter()
+          img = renderer.render(list(y + v * (times - stamp)), row_weights=w)
+          render_s.append(time.perf_counter() - t0)
+          ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+          frame = run.Frame(cv2.imdecode(jpg, cv2.IMREAD_GRAYSCALE), stamp, 0, 0.0)
+          est = estimator.estimate(frame.image)
+          if est.detected:
+            t_seen = run.detection_time(frame, est, r)
+            at_stamp.append(est.position_mm - float(y))
+            at_row.append(est.position_mm - float(y + v * (t_seen - stamp)))
+        a, b = np.abs(at_stamp), np.abs(at_row)
+        row = {
+          "speed_mm_s": v,
+          "readout_ms": r * 1000.0,
+          "exposure_ms": e * 1000.0,
+          "detection_rate": len(a) / len(ys),
+          "stamp_bias_mm": float(np.mean(at_stamp)) if a.size else math.nan,
+          "stamp_p95_abs_mm": float(np.percentile(a, 95)) if a.size else math.nan,
+          "stamp_max_abs_mm": float(a.max()) if a.size else math.nan,
+          "row_bias_mm": float(np.mean(at_row)) if b.size else math.nan,
+          "row_p95_abs_mm": float(np.percentile(b, 95)) if b.size else math.nan,
+          "row_max_abs_mm": float(b.max()) if b.size else math.nan,
+          "render_ms_median": float(np.median(render_s) * 1e3),
+        }
+        rows.append(row)
+        print(
+          f"{v:5.0f} mm/s readout {row['readout_ms']:4.1f} ms exposure {row['exposure_ms']:4.1f} "
+          f"ms  detected {row['detection_rate']:.2f}  at the stamp: bias "
+          f"{row['stamp_bias_mm']:+.2f} p95 {row['stamp_p95_abs_mm']:.2f} max "
+          f"{row['stamp_max_abs_mm']:.2f} mm  at the marker's row: bias {row['row_bias_mm']:+.2f} "
+          f"p95 {row['row_p95_abs_mm']:.2f} max {row['row_max_abs_mm']:.2f} mm  render "
+          f"{row['render_ms_median']:.1f} ms",
+          flush=True,
+        )
+  return rows
+
+
 def main(argv: list[str] | None = None) -> int:
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   p.add_argument("--frames", type=int, default=100)
   p.add_argument("--speeds", default="0,100,200,400", help="mm/s")
   p.add_argument("--exposures-ms", default="0,5,10,20,30")
   p.add_argument("--accel-mm-s2", type=float, default=700.0)
+  p.add_argument("--readouts-ms", default="0,10,20,30")
+  p.add_argument("--readout-speeds", default="100,200,300", help="mm/s, the rolling-shutter table")
+  p.add_argument("--readout-exposures-ms", default="0,10")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", default="bench/results/motion_blur_cpu.json")
   args = p.parse_args(argv)
@@ -179,6 +240,15 @@ def main(argv: list[str] | None = None) -> int:
       renderer, estimator, args.accel_mm_s2, exposures, quality
     ),
     "timing": timing(renderer, camera, scene),
+    "rolling_shutter": rolling_shutter(
+      renderer,
+      estimator,
+      ys,
+      [float(v) for v in args.readout_speeds.split(",")],
+      [float(v) / 1000.0 for v in args.readouts_ms.split(",")],
+      [float(v) / 1000.0 for v in args.readout_exposures_ms.split(",")],
+      quality,
+    ),
   }
   io.atomic_write_json(args.out, out)
   print(f"px per mm of travel {px_per_mm:.2f}; wrote {args.out}")

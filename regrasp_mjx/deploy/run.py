@@ -70,7 +70,7 @@ from regrasp_mjx import cmdline, io
 from regrasp_mjx.deploy import camera as camera_lib
 from regrasp_mjx.deploy import link, pd, protocol
 from regrasp_mjx.deploy.calibrate import CameraCalibration
-from regrasp_mjx.deploy.marker import MarkerEstimator
+from regrasp_mjx.deploy.marker import Estimate, MarkerEstimator
 from regrasp_mjx.deploy.policy import NumpyPolicy, load_policy, save_policy
 
 # ---------------------------------------------------------------------------------------------
@@ -585,6 +585,11 @@ class ControllerConfig:
   object is extrapolated no further than where it would stop)."""
   fit_frames: int = 4
   """Detections the ``accel`` model's fit uses (at least 3; fewer recent ones: velocity only)."""
+  readout_s: float = 0.0
+  """The camera's rolling-shutter readout, top row to bottom row: each detection is timed at
+  its marker's row, ``t_capture + (row / (H - 1) - 0.5) * readout_s`` (``row`` the mean of the
+  marker's corners, ``H`` the frame's height; the stamp is the middle row's, as simrobot's).
+  0: a global shutter, every detection at its frame's stamp."""
   grip_s: float = 0.3
   """Hold the wrist this long after the grip command while the fingers close."""
   approach_timeout_s: float = 3.0
@@ -627,6 +632,7 @@ class ControllerConfig:
         "ki",
         "i_limit_rad",
         "grip_lead_s",
+        "readout_s",
         "return_timeout_s",
         "stop_linger_s",
       ),
@@ -766,6 +772,16 @@ def fit_motion(t_s: Sequence[float], pos_mm: Sequence[float]) -> tuple[float, fl
   a_mat = np.stack([np.ones(n), tau, 0.5 * tau * tau], axis=1)
   (_, v, a), *_ = np.linalg.lstsq(a_mat, np.asarray(pos_mm, np.float64), rcond=None)
   return float(v), float(np.clip(a, -MAX_ACC_MM_S2, MAX_ACC_MM_S2))
+
+
+def detection_time(frame: Frame, est: Estimate, readout_s: float) -> float:
+  """When the camera saw the marker of ``est`` in ``frame``: the frame's stamp (its middle row's
+  time), moved to the marker's row for a rolling shutter of ``readout_s`` (top row to bottom
+  row), whose rows are exposed one after another."""
+  if readout_s <= 0 or est.corners_px is None:
+    return frame.t_capture
+  row = float(np.mean(est.corners_px[:, 1]))
+  return frame.t_capture + (row / max(frame.image.shape[0] - 1, 1) - 0.5) * readout_s
 
 
 def predict_mm(mk: _Marker, horizon_s: float, model: str = "velocity") -> float:
@@ -940,14 +956,15 @@ class Controller:
       # one before it (frames arrive in capture order: older ones are dropped). The two newest
       # give the velocity, all of them the fit.
       track = self._track
-      if track and not 0 < frame.t_capture - track[-1][0] <= 4 * self.cfg.hold_s:
+      t_seen = detection_time(frame, est, self.cfg.readout_s)
+      if track and not 0 < t_seen - track[-1][0] <= 4 * self.cfg.hold_s:
         track.clear()
-      track.append((frame.t_capture, pos))
+      track.append((t_seen, pos))
       del track[: -self.cfg.fit_frames]
       ts, ps = [t for t, _ in track], [q for _, q in track]
       vel = fit_motion(ts[-2:], ps[-2:])[0]
       fv, acc = fit_motion(ts, ps)
-      self._marker = _Marker(pos, frame.t_capture, vel, fv, acc)
+      self._marker = _Marker(pos, t_seen, vel, fv, acc)
 
   def _wait_until(self, t: float) -> None:
     """Sleeps until clock time ``t``, processing camera frames as they arrive."""
@@ -1205,6 +1222,7 @@ SEED_STRIDE = 100003
 CONTROLLER_FLAGS = {
   **{f: f for f in ("kp", "kd", "ki", "hold_s", "stop_s", "grip_lead_s", "grip_model")},
   **{f: f for f in ("fit_frames", "grip_s", "approach_timeout_s", "return_timeout_s")},
+  "readout_s": "readout_s",
   "return_tol_rad": "return_tol_rad",
   "i_limit_rad": "i_limit",
   "max_rate_rad_s": "max_rate",
@@ -1301,6 +1319,13 @@ def build_parser() -> argparse.ArgumentParser:
     "acceleration (least squares over --fit-frames detections)",
   )
   p.add_argument("--fit-frames", type=int, default=d.fit_frames, help="the accel model's window")
+  p.add_argument(
+    "--readout-s",
+    type=float,
+    default=d.readout_s,
+    help="the camera's rolling-shutter readout, top row to bottom (0: a global shutter); each "
+    "detection is timed at its marker's row",
+  )
   p.add_argument("--grip-s", type=float, default=d.grip_s)
   p.add_argument("--approach-timeout-s", type=float, default=d.approach_timeout_s)
   p.add_argument("--return-timeout-s", type=float, default=d.return_timeout_s)

@@ -1,7 +1,7 @@
 """The simulated robot: the MuJoCo C twin behind the UDP protocol, with a synthetic camera.
 
 ``python -m regrasp_mjx.deploy.simrobot --port PORT [--camera-port CPORT] [--object cuboid]
-[--camera-fps 30] [--camera-latency-ms 30] [--exposure-ms 0] [--loss 0] [--duplicate 0]
+[--camera-fps 30] [--camera-latency-ms 30] [--exposure-ms 0] [--readout-ms 0] [--loss 0] [--duplicate 0]
 [--reorder 0] [--seed 0] [--realtime-factor 1] [--write-setup DIR] [--trial-log truth.csv]`` binds 127.0.0.1 (ports 0
 pick free ones; the line ``simrobot: link HOST:PORT camera HOST:CPORT`` on stdout names them)
 and serves until SIGINT/SIGTERM or ``--duration-s``.
@@ -26,9 +26,10 @@ What it does, on the clock ``run.ScaledClock(--realtime-factor)``:
   objects beyond ``max_object_mm`` are REFUSED.
 - **Camera**: exposures at ``camera_fps``, each rendered (``synthetic.HandScene`` with the
   object at its simulated position; the camera is fixed to the hand; with ``--exposure-ms``,
-  averaged over the object's positions while the shutter is open, and stamped at the
-  exposure's middle) and JPEG-encoded at once,
-  then sent ``camera_latency`` after the exposure to every subscribed client (the stream format
+  averaged over the object's positions while the shutter is open; with ``--readout-ms``, a
+  rolling shutter, each row at its own time; stamped at the middle row's exposure middle) and
+  JPEG-encoded at once, then sent ``camera_latency`` after the last row's exposure to every
+  subscribed client (the stream format
   is in ``run.py``). Pixel noise comes from a bank of pre-drawn noise images at random offsets
   (drawing 300k Gaussians per frame would cost more than the rendering).
 - **Impairments**: ``--loss`` etc. impair everything the robot sends on the link (FEEDBACK,
@@ -90,6 +91,10 @@ class SimRobotConfig:
   exposure_s: float = 0.0
   """Shutter open time: a frame averages the scene over the ``exposure_s`` before its capture,
   so a sliding object smears (motion blur). 0: an instantaneous exposure."""
+  readout_s: float = 0.0
+  """Rolling shutter: the rows are exposed one after another, the top row first and the bottom
+  row ``readout_s`` later (each for ``exposure_s``), so a sliding object is seen at its row's
+  time. 0: a global shutter, every row at once."""
   command_timeout_s: float = 0.5
   """No valid COMMAND for this long after the first of a trial: hold and report COMM_TIMEOUT."""
   command_max_age_s: float = 0.1
@@ -112,14 +117,16 @@ class SimRobotConfig:
         "noise_sigma",
         "blur_sigma_px",
         "exposure_s",
+        "readout_s",
         "max_object_mm",
       ),
     )
-    if self.exposure_s >= 1.0 / self.camera_fps:
-      raise ValueError(
-        f"exposure_s {self.exposure_s} must be shorter than the frame period "
-        f"{1.0 / self.camera_fps:.4f} s (camera_fps {self.camera_fps})"
-      )
+    for name in ("exposure_s", "readout_s"):  # a row's opening, and the rows' readout
+      if getattr(self, name) >= 1.0 / self.camera_fps:
+        raise ValueError(
+          f"{name} {getattr(self, name)} must be shorter than the frame period "
+          f"{1.0 / self.camera_fps:.4f} s (camera_fps {self.camera_fps})"
+        )
     if not 1 <= self.jpeg_quality <= 100:
       raise ValueError(f"jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
     if self.clock_offset_s is not None and not math.isfinite(self.clock_offset_s):
@@ -140,6 +147,8 @@ EXPOSURE_STEP_MM = 0.5
 """Travel between the instants an exposure is rendered at (0.7 px on the default camera,
 under its 0.9 px optical blur)."""
 EXPOSURE_MAX_SAMPLES = 16
+ROLLING_MAX_SAMPLES = 48
+"""A rolling shutter's instants span its readout too, each one seen by a band of rows."""
 
 
 def exposure_times(t_end: float, exposure_s: float, travel_mm: float) -> np.ndarray:
@@ -150,6 +159,35 @@ def exposure_times(t_end: float, exposure_s: float, travel_mm: float) -> np.ndar
   if k == 1:
     return np.array([t_end])
   return t_end - exposure_s + (np.arange(k) + 0.5) * (exposure_s / k)
+
+
+def shutter_times(
+  t_end: float, exposure_s: float, readout_s: float, travel_mm: float
+) -> np.ndarray:
+  """The instants a frame whose last row closes at ``t_end`` is rendered at. A global shutter
+  (``readout_s`` 0): ``exposure_times``. A rolling one: evenly spaced from the first row's
+  opening, ``t_end - readout_s - exposure_s``, to ``t_end``, both included, one per
+  ``EXPOSURE_STEP_MM`` of ``travel_mm`` (the object's travel in that span) plus one, at most
+  ``ROLLING_MAX_SAMPLES``; the rows weigh them (``row_openings``, ``synthetic.shutter_weights``)."""
+  if readout_s <= 0:
+    return exposure_times(t_end, exposure_s, travel_mm)
+  k = int(min(ROLLING_MAX_SAMPLES, max(1, math.ceil(travel_mm / EXPOSURE_STEP_MM) + 1)))
+  if k == 1:
+    return np.array([t_end])
+  return np.linspace(t_end - readout_s - exposure_s, t_end, k)
+
+
+def row_openings(t_end: float, exposure_s: float, readout_s: float, rows: int) -> np.ndarray:
+  """When each of ``rows`` image rows opens, top row first, for a frame whose last row closes
+  at ``t_end``: row ``i`` is open from ``t_end - readout_s - exposure_s + readout_s * i / (rows -
+  1)`` for ``exposure_s``."""
+  return t_end - readout_s - exposure_s + readout_s * np.arange(rows) / max(rows - 1, 1)
+
+
+def capture_time(t_end: float, exposure_s: float, readout_s: float) -> float:
+  """A frame's stamp: the middle of its middle row's opening (the last row closing at
+  ``t_end``), the instant a smeared marker's centre shows on that row."""
+  return t_end - readout_s / 2 - exposure_s / 2
 
 
 class Renderer:
@@ -181,10 +219,16 @@ class Renderer:
       self._pos = self._neg = None
     self.render(0.0)  # the first frame builds the distortion map (~0.1 s): not mid-trial
 
-  def render(self, object_mm: float | Sequence[float], marker: bool = True) -> np.ndarray:
+  def render(
+    self,
+    object_mm: float | Sequence[float],
+    marker: bool = True,
+    row_weights: np.ndarray | None = None,
+  ) -> np.ndarray:
     """A frame with the object at ``object_mm``, or exposed over the positions of a sequence
-    (motion blur); past the palm's end it has fallen off (and would reach behind the camera),
-    so only the palm is drawn at that instant."""
+    (motion blur; with ``row_weights`` ``[H, N]``, a rolling shutter's rows weigh them); past the
+    palm's end it has fallen off (and would reach behind the camera), so only the palm is drawn
+    at that instant."""
     ys = [object_mm] if np.isscalar(object_mm) else list(object_mm)
     sets = []
     for y in ys:
@@ -194,7 +238,7 @@ class Renderer:
       elif not marker:
         plates = plates[:-1]  # and the object marker last
       sets.append(plates)
-    img = S.render_exposure(self.camera, sets, self.imaging)
+    img = S.render_exposure(self.camera, sets, self.imaging, row_weights=row_weights)
     if self._pos is not None:
       w, h = self._size
       k = int(self._rng.integers(len(self._pos)))
@@ -302,9 +346,11 @@ class SimRobot:
     self._pending_frames: collections.deque = collections.deque()
     self._stop = threading.Event()
     now = self.clock()
-    # The object's recent positions (clock time, mm), for exposures that last (motion blur).
+    # The object's recent positions (clock time, mm), for exposures that last (motion blur)
+    # and rows exposed one after another (a rolling shutter).
+    self._shutter_s = cfg.exposure_s + cfg.readout_s
     self._history: collections.deque = collections.deque(
-      maxlen=int(cfg.exposure_s / self.env_cfg.sim_dt) + 3
+      maxlen=int(self._shutter_s / self.env_cfg.sim_dt) + 3
     )
     self._t_phys = now
     self._history.append((now, self.sim.object_mm))
@@ -345,7 +391,7 @@ class SimRobot:
     n = int((t - self._t_phys) / dt + 1e-9)
     if n <= 0:
       return
-    if self.cfg.exposure_s <= 0:
+    if self._shutter_s <= 0:
       mujoco.mj_step(self.sim.m, self.sim.d, nstep=n)
       self._t_phys += n * dt
       return
@@ -354,18 +400,25 @@ class SimRobot:
       self._t_phys += dt
       self._history.append((self._t_phys, self.sim.object_mm))
 
-  def _exposed_positions(self, t: float) -> list[float]:
-    """The object's positions (mm) at the ``exposure_times`` of the exposure ending at ``t``,
-    from the physics' history; before the trial's reset, where it was placed."""
-    e = self.cfg.exposure_s
-    if e <= 0:
-      return [self.sim.object_mm]
+  def _exposed_positions(self, t: float) -> tuple[list[float], np.ndarray | None]:
+    """The object's positions (mm) at the ``shutter_times`` of the frame whose last row closes
+    at ``t``, from the physics' history (before the trial's reset, where it was placed), and for
+    a rolling shutter the rows' weights of them (``[H, N]``; None: every row sees their mean)."""
+    e, r = self.cfg.exposure_s, self.cfg.readout_s
+    if e + r <= 0:
+      return [self.sim.object_mm], None
     ts, ys = (np.array(v) for v in zip(*self._history, strict=True))
     if not np.isfinite(ys).all():
-      return [math.nan]
-    inside = (ts > t - e) & (ts < t)
-    travel = np.ptp(np.concatenate([np.interp([t - e, t], ts, ys), ys[inside]]))
-    return [float(y) for y in np.interp(exposure_times(t, e, travel), ts, ys)]
+      return [math.nan], None
+    t0 = t - e - r
+    inside = (ts > t0) & (ts < t)
+    travel = np.ptp(np.concatenate([np.interp([t0, t], ts, ys), ys[inside]]))
+    times = shutter_times(t, e, r, travel)
+    positions = [float(y) for y in np.interp(times, ts, ys)]
+    if r <= 0 or len(times) == 1:
+      return positions, None
+    rows = self.renderer.camera.image_size[1]
+    return positions, S.shutter_weights(times, row_openings(t, e, r, rows), e)
 
   def _finite(self) -> bool:
     d = self.sim.d
@@ -499,14 +552,13 @@ class SimRobot:
     if not fresh or self._cam is None:
       return
     self._advance_to(t)
-    ys = self._exposed_positions(t) if self._finite() else [math.nan]
+    ys, weights = self._exposed_positions(t) if self._finite() else ([math.nan], None)
     try:
-      img = self.renderer.render(ys, marker=self.marker_visible)
+      img = self.renderer.render(ys, marker=self.marker_visible, row_weights=weights)
     except (ValueError, cv2.error):  # a frame lost, as a camera loses one; the loop goes on
       self.counts["render_errors"] += 1
       return
-    # Stamped at the exposure's middle: the instant a smeared marker's centre shows.
-    t_capture = t - self.cfg.exposure_s / 2
+    t_capture = capture_time(t, self.cfg.exposure_s, self.cfg.readout_s)
     body = run.encode_frame(img, self._frame_seq, t_capture, self.cfg.jpeg_quality)
     self._frame_seq += 1
     self.counts["frames_rendered"] += 1
@@ -620,14 +672,16 @@ def _check_flags(args) -> None:
     ("--camera-latency-ms", args.camera_latency_ms, ">="),
     ("--noise-sigma", args.noise_sigma, ">="),
     ("--exposure-ms", args.exposure_ms, ">="),
+    ("--readout-ms", args.readout_ms, ">="),
   ):
     if not (math.isfinite(v) and (v > 0 if low == ">" else v >= 0)):
       raise ValueError(f"{flag} must be a finite number {low} 0, got {v}")
-  if args.exposure_ms >= 1000.0 / args.camera_fps:
-    raise ValueError(
-      f"--exposure-ms must be shorter than the frame period {1000.0 / args.camera_fps:.1f} ms "
-      f"(--camera-fps {args.camera_fps}), got {args.exposure_ms}"
-    )
+  for flag, v in (("--exposure-ms", args.exposure_ms), ("--readout-ms", args.readout_ms)):
+    if v >= 1000.0 / args.camera_fps:
+      raise ValueError(
+        f"{flag} must be shorter than the frame period {1000.0 / args.camera_fps:.1f} ms "
+        f"(--camera-fps {args.camera_fps}), got {v}"
+      )
   if not 1 <= args.jpeg_quality <= 100:
     raise ValueError(f"--jpeg-quality must be in [1, 100], got {args.jpeg_quality}")
   if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s >= 0):
@@ -666,6 +720,12 @@ def main(argv: Sequence[str] | None = None) -> int:
   p.add_argument(
     "--exposure-ms", type=float, default=0.0, help="shutter open time (motion blur; default 0)"
   )
+  p.add_argument(
+    "--readout-ms",
+    type=float,
+    default=0.0,
+    help="rolling shutter: top row to bottom row (default 0, a global shutter)",
+  )
   p.add_argument("--command-timeout-s", type=float, default=0.5)
   p.add_argument("--frame-loss", type=float, default=0.0, help="camera datagram loss probability")
   p.add_argument("--seed", type=int, default=0)
@@ -700,6 +760,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       jpeg_quality=args.jpeg_quality,
       noise_sigma=args.noise_sigma,
       exposure_s=args.exposure_ms / 1000.0,
+      readout_s=args.readout_ms / 1000.0,
       command_timeout_s=args.command_timeout_s,
     )
     clock = run.ScaledClock(args.realtime_factor)

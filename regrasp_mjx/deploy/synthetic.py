@@ -337,6 +337,7 @@ def render_exposure(
   plate_sets: Sequence[Sequence[Plate]],
   imaging: Imaging = Imaging(),
   rng: np.random.Generator | None = None,
+  row_weights: np.ndarray | None = None,
 ) -> np.ndarray:
   """One frame exposed over the scenes ``plate_sets`` (the instants of the shutter's opening).
 
@@ -344,22 +345,68 @@ def render_exposure(
   noise and quantization: a moving edge smears over the distance it travels in the exposure
   (motion blur), while what stays still stays sharp. One set is an instantaneous exposure, the
   same frame as ``render``.
+
+  ``row_weights`` ``[H, N]`` (N = len(plate_sets), each row summing to 1) weighs the instants
+  per image row instead of the plain mean: a rolling shutter, whose rows are exposed one after
+  another (``shutter_weights``).
   """
   if not plate_sets:
     raise ValueError("an exposure needs at least one scene (plate set), got none")
   rng = np.random.default_rng(0) if rng is None else rng
+  n = len(plate_sets)
+  if row_weights is not None:
+    row_weights = np.asarray(row_weights, np.float32)
+    shape = (camera.image_size[1], n)
+    if row_weights.shape != shape:
+      raise ValueError(
+        f"row_weights must have shape {shape} (rows, instants), got {row_weights.shape}"
+      )
   refl = _reflectance(camera, plate_sets[0], imaging)
-  if len(plate_sets) > 1:
+  if n > 1:
     # Only what moves changes between the instants: outside the moving plates' window every
     # instant is the first, so the mean is taken inside it (the same frame, a fraction of the
     # work: the remap of the whole canvas is most of a frame's cost).
     x0, y0, x1, y1 = window = _moving_window(camera, plate_sets)
-    if x1 > x0 and y1 > y0:
+    if x1 > x0 and y1 > y0 and row_weights is None:
       acc = refl[y0:y1, x0:x1].copy()
       for plates in plate_sets[1:]:
         acc += _reflectance(camera, plates, imaging, window)
-      refl[y0:y1, x0:x1] = acc * (1.0 / len(plate_sets))
+      refl[y0:y1, x0:x1] = acc * (1.0 / n)
+    elif x1 > x0 and y1 > y0:
+      w = row_weights[y0:y1]
+      acc = refl[y0:y1, x0:x1] * w[:, :1]
+      for i in range(1, n):
+        # An instant counts only in the rows that were open at it: only they are rendered.
+        rows = np.flatnonzero(w[:, i])
+        if rows.size:
+          r0, r1 = int(rows[0]), int(rows[-1]) + 1
+          part = _reflectance(camera, plate_sets[i], imaging, (x0, y0 + r0, x1, y0 + r1))
+          acc[r0:r1] += part * w[r0:r1, i : i + 1]
+      refl[y0:y1, x0:x1] = acc
   return finish(refl, imaging, rng)
+
+
+def shutter_weights(times: np.ndarray, row_starts: np.ndarray, exposure_s: float) -> np.ndarray:
+  """Weights ``[R, N]`` of the instants ``times`` (``[N]``, evenly spaced, rising) for rows
+  whose shutter opens at ``row_starts`` (``[R]``) for ``exposure_s``: the mean, over each row's
+  opening, of the scene interpolated linearly in time between the instants (the value at the
+  opening for ``exposure_s`` 0). Openings must lie within ``times[0]`` to ``times[-1]``; each
+  row sums to 1."""
+  t = np.asarray(times, float)
+  a = np.asarray(row_starts, float)[:, None]
+  if t.size == 1:
+    return np.ones((a.shape[0], 1))
+  h = (t[-1] - t[0]) / (t.size - 1)
+  if exposure_s <= 0:
+    w = np.maximum(0.0, 1.0 - np.abs(a - t) / h)
+  else:
+
+    def cdf(x):  # the integral of each instant's hat function up to x, in units of h
+      u = np.clip((x - t) / h, -1.0, 1.0)
+      return np.where(u <= 0, (u + 1) ** 2 / 2, 1 - (1 - u) ** 2 / 2)
+
+    w = (cdf(a + exposure_s) - cdf(a)) * (h / exposure_s)
+  return w / w.sum(axis=1, keepdims=True)
 
 
 def _same_plate(a: Plate, b: Plate) -> bool:
