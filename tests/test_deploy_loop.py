@@ -264,6 +264,59 @@ def test_a_rolling_shutter_sees_the_marker_at_its_row_and_the_controller_times_i
     assert run.detection_time(frame, mk, 0.0) == stamp
 
 
+class _ManualClock:
+  """A clock a test sets by hand."""
+
+  def __init__(self, t: float):
+    self.t = t
+
+  def __call__(self) -> float:
+    return self.t
+
+
+def _wait_readable(sock) -> None:
+  assert select.select([sock], [], [], 2.0)[0], "no datagram within 2 s"
+
+
+def test_a_late_tick_takes_no_command_sent_after_its_time():
+  # The robot's loop renders frames in the thread that runs the ticks, so a tick can run a few
+  # milliseconds after its time. A COMMAND sent in between takes effect from the next tick on:
+  # before the fix the late tick applied it, so the grip (and every other command; 18-35 % of
+  # them at real time, up to 59 ms early) reached the physics before it was sent, and trials
+  # with a slower-rendered exposure ended gripped short.
+  clock = _ManualClock(10.0)
+  with contextlib.closing(simrobot.SimRobot(camera_bind=None, clock=clock)) as robot:
+    with contextlib.closing(link.UdpEndpoint(peer=robot.address, clock=clock)) as ctl:
+      target0, tick = robot._target, robot._next_tick
+      clock.t = tick - 0.002  # sent before the tick's time: the tick takes it
+      ctl.send(protocol.Command(0.2))
+      clock.t = tick + 0.005  # the loop is 5 ms late and sees the next one as well,
+      ctl.send(protocol.Command(0.3, grip=1.0))  # sent after the tick's time
+      _wait_readable(robot.link.socket)
+      time.sleep(0.05)
+      robot._receive(clock.t)
+      robot._tick(tick)
+      assert (robot._target, robot._grip) == (0.2, False), target0
+      robot._tick(tick + robot.env_cfg.ctrl_dt)
+      assert (robot._target, robot._grip) == (0.3, True)
+
+
+def test_a_frame_shows_the_physics_at_its_stamp():
+  # The physics moves in whole 4 ms substeps; a frame due between two of them ends at the
+  # earlier one and is stamped and sent from there (stamped at its due time, a frame without an
+  # exposure showed the object 2 ms stale on average, -0.3 mm at the slide's speeds).
+  clock = _ManualClock(5.0)
+  cfg = simrobot.SimRobotConfig(camera_latency_s=0.03)
+  with contextlib.closing(simrobot.SimRobot(cfg, clock=clock)) as robot:
+    robot._subscribers[("127.0.0.1", 9)] = clock.t
+    t0 = robot._t_phys
+    robot._expose(t0 + 0.0061, clock.t)
+    assert robot._t_phys == pytest.approx(t0 + 0.004)
+    due, body = robot._pending_frames[-1]
+    t_capture = run.FRAME_HEADER.unpack_from(body)[4]
+    assert t_capture == robot._t_phys and due == pytest.approx(robot._t_phys + 0.03)
+
+
 def test_tilt_policy_steers_to_its_tilt(tilt):
   pol = tilt
   # w* = -clip(k e, +-0.34), k = 0.34 / 40 mm. Level wrist, goal +40: w* = -0.34, so tilt

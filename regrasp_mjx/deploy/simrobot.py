@@ -11,8 +11,10 @@ What it does, on the clock ``run.ScaledClock(--realtime-factor)``:
 - **Physics** runs in the twin's ``sim_dt`` substeps (4 ms by default) and is advanced to
   whatever time something needs the state (a control tick, a camera exposure), so it tracks the
   clock exactly.
-- **Control ticks** every ``ctrl_dt`` (20 ms): the newest accepted COMMAND (or GLOVE) sets the
-  wrist servo target and the grip; a FEEDBACK (wrist angle, velocity, grip closure, faults)
+- **Control ticks** every ``ctrl_dt`` (20 ms): the newest accepted COMMAND (or GLOVE) that had
+  arrived by the tick's time (its send stamp in this clock; a tick that runs late, behind a
+  frame's rendering, does not take a command sent after it) sets the wrist servo target and
+  the grip; a FEEDBACK (wrist angle, velocity, grip closure, faults)
   stamped with the tick's time goes to the controller. STOP brakes the wrist where it is for as
   long as the commands carry it. With no valid COMMAND for ``command_timeout_s`` after the
   first of a trial, the robot holds the wrist and reports ``COMM_TIMEOUT``.
@@ -24,7 +26,8 @@ What it does, on the clock ``run.ScaledClock(--realtime-factor)``:
   and mass are drawn from ``--friction``/``--mass-g`` ranges), the object is put at
   ``object_mm`` (NaN: the palm centre), and an ACK answers. Goals beyond ``max_goal_mm`` and
   objects beyond ``max_object_mm`` are REFUSED.
-- **Camera**: exposures at ``camera_fps``, each rendered (``synthetic.HandScene`` with the
+- **Camera**: exposures at ``camera_fps`` (each ending at the last physics substep before its
+  time, so it shows the object where it was at its stamp), each rendered (``synthetic.HandScene`` with the
   object at its simulated position; the camera is fixed to the hand; with ``--exposure-ms``,
   averaged over the object's positions while the shutter is open; with ``--readout-ms``, a
   rolling shutter, each row at its own time; stamped at the middle row's exposure middle) and
@@ -382,7 +385,9 @@ class SimRobot:
     self._braking: float | None = None  # the angle a STOP holds, while STOP is commanded
     self._command: protocol.Command | protocol.Glove | None = None
     self._t_command = -math.inf
-    self._armed = False  # a COMMAND has arrived since the last RESET
+    self._armed = False  # a COMMAND has taken effect since the last RESET
+    # COMMANDs (and GLOVEs) read but not yet in effect: (arrival time, body), oldest first.
+    self._inbox: collections.deque = collections.deque()
     self._timed_out = False
 
   def _advance_to(self, t: float) -> None:
@@ -432,7 +437,15 @@ class SimRobot:
       if isinstance(body, protocol.Reset):
         self._on_reset(msg, now)
       elif isinstance(body, protocol.Command | protocol.Glove):
-        self._command, self._t_command, self._armed = body, now, True
+        # In effect from when it arrived (its send stamp in this clock; on one host the
+        # transit is microseconds), not from when this loop read it: a loop held up by a
+        # frame's rendering runs the ticks that fell due meanwhile late, and a command read then
+        # must not reach the physics at a tick before it was even sent.
+        offset = self.link.receiver.offset_s
+        t_arrival = now if offset is None else min(now, msg.t_send + offset)
+        if self._inbox:
+          t_arrival = max(t_arrival, self._inbox[-1][0])
+        self._inbox.append((t_arrival, body))
     if self._cam is not None:
       for _ in range(64):
         try:
@@ -453,7 +466,8 @@ class SimRobot:
       self.link.send(protocol.Ack(protocol.MsgType.RESET, msg.seq, protocol.AckStatus.REFUSED))
       return
     last = self._last_reset
-    if self._trial is not None and not self._armed and last is not None and body.same_as(last):
+    idle = not (self._armed or self._inbox)
+    if self._trial is not None and idle and last is not None and body.same_as(last):
       # A resend whose ACK was lost: no COMMAND has run since, so the trial is as it began.
       self.link.send(protocol.Ack(protocol.MsgType.RESET, msg.seq))
       return
@@ -499,6 +513,9 @@ class SimRobot:
   # -- control tick ----------------------------------------------------------------------------
 
   def _tick(self, t: float) -> None:
+    while self._inbox and self._inbox[0][0] <= t:  # the newest command that arrived by t
+      self._t_command, self._command = self._inbox.popleft()
+      self._armed = True
     self._advance_to(t)
     sim, cfg, ecfg = self.sim, self.cfg, self.env_cfg
     self.counts["ticks"] += 1
@@ -552,6 +569,10 @@ class SimRobot:
     if not fresh or self._cam is None:
       return
     self._advance_to(t)
+    # The physics moves in whole substeps, so the frame ends at the last one before t (up to
+    # sim_dt early): stamped, and sent, from there, it shows the object exactly where it was
+    # at its stamp (stamped at t, a frame without an exposure showed it 2 ms stale on average).
+    t = self._t_phys
     ys, weights = self._exposed_positions(t) if self._finite() else ([math.nan], None)
     try:
       img = self.renderer.render(ys, marker=self.marker_visible, row_weights=weights)
@@ -610,6 +631,7 @@ class SimRobot:
           if now - self._next_frame > period:
             self.counts["frames_skipped"] += 1
             self._next_frame = now + period
+          self._receive(clock())  # what arrived while the frame rendered, before the next tick
       self._deliver_frames(clock())
       if pump is not None:
         pump()
