@@ -471,9 +471,15 @@ def gentle_tilt(tmp_path_factory):
 
 
 @pytest.mark.parametrize(
-  "model, lead, exposure_s", [("velocity", 0.27, 0.0), ("accel", 0.15, 0.0), ("accel", 0.15, 0.02)]
+  "model, lead, exposure_s, readout_s",
+  [
+    ("velocity", 0.27, 0.0, 0.0),
+    ("accel", 0.15, 0.0, 0.0),
+    ("accel", 0.15, 0.02, 0.0),
+    ("accel", 0.15, 0.0, 0.03),
+  ],
 )
-def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead, exposure_s):
+def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead, exposure_s, readout_s):
   # Lead 0.27 s and the gentler tilt gave final errors of 1.7-6.2 mm in 4 runs on the
   # loaded 2-core machine (lead 0.15 s with tilt 0.34 rad overshot by 12-16 mm in 2 of 3).
   # A real-time loop on two shared cores: it missed the 10 mm window once in a full suite
@@ -484,13 +490,17 @@ def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead, exposure_s):
   # beside one busy core, 11 of 12 (the object at the robot's grip 14.0-19.4 mm, the miss 10.6).
   # The accel model (lead 0.15 s, the fingers' closing time): 20 of 20 idle (0.2-7.3 mm),
   # 10 of 12 beside a busy core (both misses short, 10.1 and 11.8 mm). With a 20 ms exposure the
-  # sliding marker smears (up to 5 px at 166 mm/s) and frames are stamped at its middle; that
-  # trial runs at half real time, as docs/DEPLOY_LOOP.md advises: at real time exposures ended
-  # shorter on the bench (0.91-0.95 against 0.98 at 10 ms, cause not established), and here it
-  # missed all 3 tries once in a full run of this file.
-  cfg = run.ControllerConfig(**{**FAST, "grip_lead_s": lead, "grip_model": model})
-  robot_cfg = simrobot.SimRobotConfig(exposure_s=exposure_s)
-  clock = run.ScaledClock(0.5 if exposure_s else 1.0)
+  # sliding marker smears (up to 5 px at 166 mm/s) and frames are stamped at its middle; with a
+  # 30 ms rolling shutter the robot reads the rows one after another and the controller times
+  # each detection at its marker's row. Those trials render more per frame, on the thread that
+  # shares this process (and its GIL) with the controller, so they run at half real time (at
+  # real time the 20 ms exposure missed all 3 tries once in a full run of this file, before the
+  # robot stopped applying commands at ticks before their arrival).
+  cfg = run.ControllerConfig(
+    **{**FAST, "grip_lead_s": lead, "grip_model": model, "readout_s": readout_s}
+  )
+  robot_cfg = simrobot.SimRobotConfig(exposure_s=exposure_s, readout_s=readout_s)
+  clock = run.ScaledClock(0.5 if exposure_s or readout_s else 1.0)
   tries = []
   for attempt in range(3):
     with (
@@ -510,8 +520,9 @@ def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead, exposure_s):
   assert s.detected >= 0.95 * s.frames > 0
   assert sum(r["mode"] == "run" for r in rows) >= 0.8 * len(rows)
   lat = np.nanmedian([r["frame_latency_s"] for r in rows])
-  # Configured 30 ms (and half the exposure) plus rendering, transport and decoding.
-  assert 0.03 + exposure_s / 2 <= lat < 0.08 + exposure_s / 2, lat
+  # Configured 30 ms (and half the exposure and readout) plus rendering, transport and decoding.
+  extra = (exposure_s + readout_s) / 2
+  assert 0.03 + extra <= lat < 0.08 + extra, lat
   assert_only_valid_messages(tap.sent)
   assert_fresh_or_holding(rows, cfg)
   assert robot.counts["comm_timeouts"] == 0
