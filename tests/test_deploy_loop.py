@@ -226,7 +226,7 @@ def test_a_rolling_shutter_sees_the_marker_at_its_row_and_the_controller_times_i
   # weighs them per row, stamps the frame at the middle row, and the controller's
   # detection_time moves each detection to its marker's row. The marker rides in the upper half
   # of this camera's image (rows 30-280 of 480), so it was seen before the stamp, and at 300
-  # mm/s its position at the stamp is 1-3 mm off (measured -1.63 mm on average over -50..50
+  # mm/s its position at the stamp is 1-3 mm off (measured -1.72 mm on average over -50..50
   # mm, bench/experiments/motion_blur.py), at its row's time within 0.3 mm.
   e, r = 0.01, 0.03  # a row's opening overlaps the previous frame's readout, as sensors do
   cfg = simrobot.SimRobotConfig(exposure_s=e, readout_s=r)
@@ -252,8 +252,7 @@ def test_a_rolling_shutter_sees_the_marker_at_its_row_and_the_controller_times_i
   est = run.MarkerSetup.from_scene(scene).estimator(renderer.camera)
   stamp, v = simrobot.capture_time(0.0, e, r), 300.0
   for y in (-20.0, 10.0, 40.0):
-    times = simrobot.shutter_times(0.0, e, r, v * (e + r))
-    w = S.shutter_weights(times, simrobot.row_openings(0.0, e, r, 480), e)
+    times, w = simrobot.shutter(0.0, e, r, v * (e + r), 480)
     img = renderer.render(list(y + v * (times - stamp)), row_weights=w)
     mk = est.estimate(img)
     frame = run.Frame(img, stamp, 0, 0.0)
@@ -293,8 +292,11 @@ def test_a_late_tick_takes_no_command_sent_after_its_time():
       clock.t = tick + 0.005  # the loop is 5 ms late and sees the next one as well,
       ctl.send(protocol.Command(0.3, grip=1.0))  # sent after the tick's time
       _wait_readable(robot.link.socket)
-      time.sleep(0.05)
-      robot._receive(clock.t)
+      for _ in range(200):  # both datagrams, however the loopback paces them
+        robot._receive(clock.t)
+        if len(robot._inbox) == 2:
+          break
+        time.sleep(0.005)
       robot._tick(tick)
       assert (robot._target, robot._grip) == (0.2, False), target0
       robot._tick(tick + robot.env_cfg.ctrl_dt)

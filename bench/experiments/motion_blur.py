@@ -161,13 +161,10 @@ def rolling_shutter(renderer, estimator, ys, speeds, readouts, exposures, qualit
     for v in speeds:
       for r in readouts:
         at_stamp, at_row, render_s = [], [], []
+        # The last row closes at 0; the object passes each y at the frame's stamp.
         stamp = simrobot.capture_time(0.0, e, r)
+        times, w = simrobot.shutter(0.0, e, r, abs(v) * (e + r), h)
         for y in ys:
-          # The object passes y at the frame's stamp; the last row closes at 0.
-          times = simrobot.shutter_times(0.0, e, r, abs(v) * (e + r))
-          w = None
-          if r > 0 and len(times) > 1:
-            w = S.shutter_weights(times, simrobot.row_openings(0.0, e, r, h), e)
           t0 = time.perf_counter()
           img = renderer.render(list(y + v * (times - stamp)), row_weights=w)
           render_s.append(time.perf_counter() - t0)

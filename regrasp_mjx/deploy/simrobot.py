@@ -154,11 +154,16 @@ ROLLING_MAX_SAMPLES = 48
 """A rolling shutter's instants span its readout too, each one seen by a band of rows."""
 
 
+def _instants(travel_mm: float, cap: int) -> int:
+  """One instant per ``EXPOSURE_STEP_MM`` of travel plus one, at most ``cap``."""
+  return int(min(cap, max(1, math.ceil(travel_mm / EXPOSURE_STEP_MM) + 1)))
+
+
 def exposure_times(t_end: float, exposure_s: float, travel_mm: float) -> np.ndarray:
   """The instants an exposure of ``exposure_s`` ending at ``t_end`` is rendered at: evenly
   spaced (each the middle of its share of the shutter time), one per ``EXPOSURE_STEP_MM`` of
   ``travel_mm`` plus one, at most ``EXPOSURE_MAX_SAMPLES``; one, ``t_end``, for no travel."""
-  k = int(min(EXPOSURE_MAX_SAMPLES, max(1, math.ceil(travel_mm / EXPOSURE_STEP_MM) + 1)))
+  k = _instants(travel_mm, EXPOSURE_MAX_SAMPLES)
   if k == 1:
     return np.array([t_end])
   return t_end - exposure_s + (np.arange(k) + 0.5) * (exposure_s / k)
@@ -174,7 +179,7 @@ def shutter_times(
   ``ROLLING_MAX_SAMPLES``; the rows weigh them (``row_openings``, ``synthetic.shutter_weights``)."""
   if readout_s <= 0:
     return exposure_times(t_end, exposure_s, travel_mm)
-  k = int(min(ROLLING_MAX_SAMPLES, max(1, math.ceil(travel_mm / EXPOSURE_STEP_MM) + 1)))
+  k = _instants(travel_mm, ROLLING_MAX_SAMPLES)
   if k == 1:
     return np.array([t_end])
   return np.linspace(t_end - readout_s - exposure_s, t_end, k)
@@ -185,6 +190,20 @@ def row_openings(t_end: float, exposure_s: float, readout_s: float, rows: int) -
   at ``t_end``: row ``i`` is open from ``t_end - readout_s - exposure_s + readout_s * i / (rows -
   1)`` for ``exposure_s``."""
   return t_end - readout_s - exposure_s + readout_s * np.arange(rows) / max(rows - 1, 1)
+
+
+def shutter(
+  t_end: float, exposure_s: float, readout_s: float, travel_mm: float, rows: int
+) -> tuple[np.ndarray, np.ndarray | None]:
+  """A frame's instants (``shutter_times``) and, for a rolling shutter that sees more than one,
+  the ``rows`` image rows' weights of them (``[rows, N]``, ``synthetic.shutter_weights`` over
+  ``row_openings``); None: every row sees their mean."""
+  times = shutter_times(t_end, exposure_s, readout_s, travel_mm)
+  if readout_s <= 0 or len(times) == 1:
+    return times, None
+  return times, S.shutter_weights(
+    times, row_openings(t_end, exposure_s, readout_s, rows), exposure_s
+  )
 
 
 def capture_time(t_end: float, exposure_s: float, readout_s: float) -> float:
@@ -418,12 +437,8 @@ class SimRobot:
     t0 = t - e - r
     inside = (ts > t0) & (ts < t)
     travel = np.ptp(np.concatenate([np.interp([t0, t], ts, ys), ys[inside]]))
-    times = shutter_times(t, e, r, travel)
-    positions = [float(y) for y in np.interp(times, ts, ys)]
-    if r <= 0 or len(times) == 1:
-      return positions, None
-    rows = self.renderer.camera.image_size[1]
-    return positions, S.shutter_weights(times, row_openings(t, e, r, rows), e)
+    times, weights = shutter(t, e, r, travel, self.renderer.camera.image_size[1])
+    return [float(y) for y in np.interp(times, ts, ys)], weights
 
   def _finite(self) -> bool:
     d = self.sim.d

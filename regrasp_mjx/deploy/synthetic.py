@@ -362,27 +362,28 @@ def render_exposure(
         f"row_weights must have shape {shape} (rows, instants), got {row_weights.shape}"
       )
   refl = _reflectance(camera, plate_sets[0], imaging)
-  if n > 1:
-    # Only what moves changes between the instants: outside the moving plates' window every
-    # instant is the first, so the mean is taken inside it (the same frame, a fraction of the
-    # work: the remap of the whole canvas is most of a frame's cost).
-    x0, y0, x1, y1 = window = _moving_window(camera, plate_sets)
-    if x1 > x0 and y1 > y0 and row_weights is None:
-      acc = refl[y0:y1, x0:x1].copy()
-      for plates in plate_sets[1:]:
-        acc += _reflectance(camera, plates, imaging, window)
-      refl[y0:y1, x0:x1] = acc * (1.0 / n)
-    elif x1 > x0 and y1 > y0:
-      w = row_weights[y0:y1]
-      acc = refl[y0:y1, x0:x1] * w[:, :1]
-      for i in range(1, n):
-        # An instant counts only in the rows that were open at it: only they are rendered.
-        rows = np.flatnonzero(w[:, i])
-        if rows.size:
-          r0, r1 = int(rows[0]), int(rows[-1]) + 1
-          part = _reflectance(camera, plate_sets[i], imaging, (x0, y0 + r0, x1, y0 + r1))
-          acc[r0:r1] += part * w[r0:r1, i : i + 1]
-      refl[y0:y1, x0:x1] = acc
+  # Only what moves changes between the instants: outside the moving plates' window every
+  # instant is the first, so the mean is taken inside it (the same frame, a fraction of the
+  # work: the remap of the whole canvas is most of a frame's cost).
+  x0, y0, x1, y1 = window = _moving_window(camera, plate_sets) if n > 1 else (0, 0, 0, 0)
+  if x1 <= x0 or y1 <= y0:  # one instant, or nothing moved
+    return finish(refl, imaging, rng)
+  if row_weights is None:
+    acc = refl[y0:y1, x0:x1].copy()
+    for plates in plate_sets[1:]:
+      acc += _reflectance(camera, plates, imaging, window)
+    refl[y0:y1, x0:x1] = acc * (1.0 / n)
+  else:
+    w = row_weights[y0:y1]
+    acc = refl[y0:y1, x0:x1] * w[:, :1]
+    for i in range(1, n):
+      # An instant counts only in the rows that were open at it: only they are rendered.
+      rows = np.flatnonzero(w[:, i])
+      if rows.size:
+        r0, r1 = int(rows[0]), int(rows[-1]) + 1
+        part = _reflectance(camera, plate_sets[i], imaging, (x0, y0 + r0, x1, y0 + r1))
+        acc[r0:r1] += part * w[r0:r1, i : i + 1]
+    refl[y0:y1, x0:x1] = acc
   return finish(refl, imaging, rng)
 
 
