@@ -103,6 +103,8 @@ def run_cell(
     f"--trial-log={work / 'truth.csv'}",
     f"--duration-s={trials * 12 + 60}",
   ]
+  if args.grip_latency_s:
+    robot_cmd.append(f"--grip-latency-s={args.grip_latency_s}")
   if args.friction:
     robot_cmd.append(f"--friction={args.friction}")
   if args.mass_g:
@@ -175,6 +177,7 @@ def run_cell(
     "grip_lead_s": lead,
     "grip_model": args.grip_model,
     "fit_frames": args.fit_frames,
+    "robot_grip_latency_s": args.grip_latency_s,
     "hold_s": hold_s,
     "trials": trials,
     "wall_s": wall,
@@ -284,6 +287,13 @@ def main(argv: list[str] | None = None) -> int:
     type=float,
     default=0.0,
     help="controller hold time (0: max(0.1, frame period + latency + 30 ms) per cell)",
+  )
+  p.add_argument(
+    "--grip-latency-s",
+    type=float,
+    default=0.0,
+    help="the simulated robot's delay from a grip command to its fingers starting to close "
+    "(simrobot's --grip-latency-s)",
   )
   p.add_argument("--friction", help="LO,HI per-trial friction (default nominal)")
   p.add_argument("--mass-g", help="LO,HI per-trial mass (default nominal)")
