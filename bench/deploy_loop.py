@@ -140,6 +140,7 @@ def run_cell(
       f"--hold-s={hold_s}",
       f"--grip-lead-s={lead}",
       f"--grip-model={args.grip_model}",
+      f"--grip-lead-gain={args.grip_lead_gain}",
       f"--fit-frames={args.fit_frames}",
       f"--readout-s={readout_s}",
       f"--realtime-factor={k}",
@@ -177,6 +178,7 @@ def run_cell(
     "grip_lead_s": lead,
     "grip_model": args.grip_model,
     "fit_frames": args.fit_frames,
+    "grip_lead_gain": args.grip_lead_gain,
     "robot_grip_latency_s": args.grip_latency_s,
     "hold_s": hold_s,
     "trials": trials,
@@ -210,6 +212,9 @@ def stats(summaries: list[dict], truth: list[dict], rows: list[dict]) -> dict:
     "true_success": float(true_ok.mean()),
     "gripped": float(gripped.mean()),
     "stopped": int(sum(s["outcome"] == "stopped" for s in summaries)),
+    # Per trial, in order: the lead it gripped with (learnt with --grip-lead-gain) and the truth.
+    "trial_grip_lead_s": [s.get("grip_lead_s", 0.0) for s in summaries],
+    "trial_true_success": [int(v) for v in true_ok],
     "true_final_error_mm_median": float(np.median(err)),
     "true_overshoot_mm_mean": float(over.mean()),
     "time_to_grip_s_mean": float(np.mean(tg)) if tg else float("nan"),
@@ -279,6 +284,13 @@ def main(argv: list[str] | None = None) -> int:
   )
   p.add_argument(
     "--fit-frames", type=int, default=ControllerConfig.fit_frames, help="the accel model's window"
+  )
+  p.add_argument(
+    "--grip-lead-gain",
+    type=float,
+    default=ControllerConfig.grip_lead_gain,
+    help="learn the lead from trial to trial, starting from each --grip-lead-s (the "
+    "controller's --grip-lead-gain; 0: fixed leads)",
   )
   p.add_argument("--kp", type=float, default=0.1)
   p.add_argument("--ki", type=float, default=2.0, help="integral gain (grip and return), 1/s")
@@ -353,6 +365,14 @@ def main(argv: list[str] | None = None) -> int:
         f"{c['frame_latency_ms_median']:.1f} ms; {c['wall_s']:.0f} s",
         flush=True,
       )
+      if args.grip_lead_gain > 0:  # the learnt lead, and the truth, trial by trial
+        print(
+          "  leads "
+          + " ".join(f"{v:.3f}" for v in c["trial_grip_lead_s"])
+          + "\n  true  "
+          + " ".join(f"{v:5d}" for v in c["trial_true_success"]),
+          flush=True,
+        )
     if args.grid_trials > 0:
       fpss, lats = _floats(args.grid_fps), _floats(args.grid_latency_ms)
       for lead in leads:

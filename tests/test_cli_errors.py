@@ -170,6 +170,10 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     ),
     (deploy_with(grip_lead_s="nan"), "--grip-lead-s: grip_lead_s must be finite and >= 0, got nan"),
     (deploy_with(readout_s="inf"), "--readout-s: readout_s must be finite and >= 0, got inf"),
+    (
+      deploy_with(grip_lead_gain="0.5"),
+      "--grip-lead-gain: grip_lead_gain needs a first lead, grip_lead_s > 0",
+    ),
     (deploy_with(i_limit="-1"), "--i-limit: i_limit_rad must be finite and >= 0, got -1.0"),
     (deploy_with(robot=nohost + ":5"), f"--robot {nohost}:5: cannot resolve host '{nohost}'"),
     (deploy_with(robot="nocolon"), "--robot: expected HOST:PORT, got 'nocolon'"),

@@ -356,6 +356,30 @@ def test_motion_fit_and_prediction():
     run.ControllerConfig(grip_model="quadratic")
   with pytest.raises(ValueError, match="fit_frames must be an integer >= 3"):
     run.ControllerConfig(fit_frames=2)
+  # The speed is predict_mm's derivative: a central difference of it, then the stop.
+  for model, h in (("velocity", 0.2), ("accel", 0.05), ("accel", 0.3)):
+    d = (run.predict_mm(mk, h + 1e-6, model) - run.predict_mm(mk, h - 1e-6, model)) / 2e-6
+    assert run.speed_mm_s(mk, h, model) == pytest.approx(d, abs=1e-3), (model, h)
+  assert run.speed_mm_s(mk, 0.3, "accel") == 0.0
+
+
+def test_the_lead_learns_from_where_the_object_ended():
+  # 15 mm past the goal at 300 mm/s: the grip came 50 ms late, and gain 0.5 adds half of it.
+  assert run.adapt_lead(0.15, 15.0, 300.0, 0.5) == pytest.approx(0.175)
+  assert run.adapt_lead(0.2, -6.0, 120.0, 0.5) == pytest.approx(0.175)  # short: earlier
+  assert run.adapt_lead(0.15, 60.0, 100.0, 1.0) == pytest.approx(0.15 + run.GRIP_LEAD_STEP_S)
+  assert run.adapt_lead(0.58, 9.0, 100.0, 1.0) == run.GRIP_LEAD_MAX_S
+  assert run.adapt_lead(0.03, -9.0, 100.0, 1.0) == run.GRIP_LEAD_MIN_S
+  # Nothing to learn from: no gain, a slow object, no final estimate, no speed.
+  for offset, speed, gain in ((15.0, 300.0, 0.0), (15.0, 19.0, 0.5), (math.nan, 300.0, 0.5)):
+    assert run.adapt_lead(0.15, offset, speed, gain) == 0.15
+  assert run.adapt_lead(0.15, 15.0, math.nan, 0.5) == 0.15
+  with pytest.raises(ValueError, match=r"grip_lead_gain must be in \[0, 1\], got 1.5"):
+    run.ControllerConfig(grip_lead_s=0.15, grip_lead_gain=1.5)
+  with pytest.raises(ValueError, match="grip_lead_gain needs a first lead, grip_lead_s > 0"):
+    run.ControllerConfig(grip_lead_gain=0.5)
+  with pytest.raises(ValueError, match="grip_lead_gain must be finite and >= 0, got -0.5"):
+    run.ControllerConfig(grip_lead_s=0.15, grip_lead_gain=-0.5)
 
 
 def _number_fields(cls):
@@ -528,6 +552,39 @@ def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead, exposure_s, read
   assert_only_valid_messages(tap.sent)
   assert_fresh_or_holding(rows, cfg)
   assert robot.counts["comm_timeouts"] == 0
+
+
+def test_a_late_grip_lengthens_the_next_trials_lead(gentle_tilt):
+  # The fingers start 50 ms after the command and the lead is 0.125 s: too short (the
+  # measured window for this hand is 0.2-0.25 s, docs/DEPLOY_LOOP.md), so the first trial
+  # grips late, and the second trial grips with the lead adapt_lead makes of the first's end.
+  # 14 probes (2026-12-20): the first ended 7.5-20.2 mm past the goal. At 0.1 s the object slid
+  # off the palm once in 40 runs, out of the camera's view (its last estimate 57 mm, truth 440).
+  cfg = run.ControllerConfig(**{**FAST, "grip_lead_s": 0.125, "grip_model": "accel"})
+  cfg = dataclasses.replace(cfg, grip_lead_gain=1.0)
+  robot_cfg = simrobot.SimRobotConfig(grip_latency_s=0.05)
+  with (
+    serving(cfg=robot_cfg) as robot,
+    controller(robot, gentle_tilt, cfg) as (ctrl, tap, rows),
+  ):
+    first = ctrl.run_trial(40.0, seed=1, trial=0)
+    second = ctrl.run_trial(40.0, seed=1, trial=1)
+    robot.stop()
+  truth = robot.trials[0]  # the robot logs a trial at the next RESET or at its stop
+  assert first.outcome == "done" and second.outcome == "done", (first.line(), second.line())
+  assert first.grip_lead_s == 0.125
+  # The end it learns from is the camera's measurement of the truth, signed along the travel.
+  assert abs(abs(first.final_offset_mm) - truth.final_error_mm) < 1.0, (first, truth)
+  assert first.final_offset_mm > 0 and first.grip_speed_mm_s > run.MIN_GRIP_SPEED_MM_S, first
+  assert second.grip_lead_s == run.adapt_lead(
+    0.125, first.final_offset_mm, first.grip_speed_mm_s, 1.0
+  )
+  assert second.grip_lead_s > 0.125
+  assert ctrl.grip_lead_s == run.adapt_lead(
+    second.grip_lead_s, second.final_offset_mm, second.grip_speed_mm_s, 1.0
+  )
+  assert "lead 0.125 s" in first.line()
+  assert_only_valid_messages(tap.sent)
 
 
 @pytest.mark.parametrize("loss", [0.01, 0.1, 0.5])

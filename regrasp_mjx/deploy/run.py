@@ -575,9 +575,11 @@ class ControllerConfig:
   grip_lead_s: float = 0.0
   """0: grip on the estimate itself (the paper's rule). > 0: grip once the object is predicted
   to have reached the grip window (or passed it) this long from now, extrapolated with the
-  estimated velocity over the frame's measured age plus the lead. The lead covers the
-  fingers' closing time (0.15 s) and the sliding while they clamp an accelerating object: 0.3 s
-  measured best at 30 fps / 30 ms on the new physics (docs/DEPLOY_LOOP.md)."""
+  estimated motion over the frame's measured age plus the lead. With the ``accel`` model the
+  lead is the hand's time from the grip command to a clamped object (0.15 s for the simulated
+  robot's fingers; 20/20 from 0.125 to 0.175 s at 30 fps / 30 ms); the ``velocity`` model,
+  which leaves the acceleration out, needed 0.3 s there (docs/DEPLOY_LOOP.md). See also
+  ``grip_lead_gain``."""
   grip_model: str = "velocity"
   """How the predictive grip extrapolates: ``velocity`` (constant velocity, the difference of
   the last two detections) or ``accel`` (constant acceleration: velocity and acceleration at
@@ -585,6 +587,13 @@ class ControllerConfig:
   object is extrapolated no further than where it would stop)."""
   fit_frames: int = 4
   """Detections the ``accel`` model's fit uses (at least 3; fewer recent ones: velocity only)."""
+  grip_lead_gain: float = 0.0
+  """Learn the lead from trial to trial (``adapt_lead``; 0: a fixed lead). After a trial that
+  gripped and did not stop, the lead grows by this gain times the time the object's final
+  position says the grip came late: how far it ended past the goal along its travel (negative:
+  short of it) over its speed at the grip. In [0, 1]; needs ``grip_lead_s`` > 0 (the first
+  trial's lead). The lead that suits a hand is its time from the grip command to a clamped
+  object (docs/DEPLOY_LOOP.md, "Constant acceleration")."""
   readout_s: float = 0.0
   """The camera's rolling-shutter readout, top row to bottom row: each detection is timed at
   its marker's row, ``t_capture + (row / (H - 1) - 0.5) * readout_s`` (``row`` the mean of the
@@ -632,6 +641,7 @@ class ControllerConfig:
         "ki",
         "i_limit_rad",
         "grip_lead_s",
+        "grip_lead_gain",
         "readout_s",
         "return_timeout_s",
         "stop_linger_s",
@@ -647,6 +657,13 @@ class ControllerConfig:
       )
     if not (isinstance(self.fit_frames, int) and self.fit_frames >= 3):
       raise ValueError(f"fit_frames must be an integer >= 3, got {self.fit_frames!r}")
+    if self.grip_lead_gain > 1:
+      raise ValueError(f"grip_lead_gain must be in [0, 1], got {self.grip_lead_gain}")
+    if self.grip_lead_gain > 0 and self.grip_lead_s == 0:
+      raise ValueError(
+        "grip_lead_gain needs a first lead, grip_lead_s > 0 (0 is the paper's rule, which has "
+        f"no lead to learn), got grip_lead_gain {self.grip_lead_gain} with grip_lead_s 0"
+      )
 
 
 class Phase:
@@ -685,6 +702,12 @@ class TrialSummary:
   """The wrist came back within ``return_tol_rad`` of its start angle."""
   final_wrist_rad: float = math.nan
   stop_reason: str = ""
+  grip_lead_s: float = 0.0
+  """The lead this trial gripped with (0: the paper's rule)."""
+  final_offset_mm: float = math.nan
+  """The last estimate past the goal along the direction of travel (negative: short of it)."""
+  grip_speed_mm_s: float = math.nan
+  """The object's speed along its travel at the grip, as the grip model extrapolated it."""
 
   def line(self) -> str:
     tg = f"grip at {self.time_to_grip_s:.2f} s" if self.gripped else "no grip"
@@ -695,6 +718,7 @@ class TrialSummary:
       f"{self.time_s:.2f} s, holds {self.hold_ticks}/{self.ticks} ticks, "
       f"marker {self.detected}/{self.frames} frames, "
       f"{'returned' if self.returned else 'not returned'} (wrist {self.final_wrist_rad:+.3f} rad)"
+      + (f", lead {self.grip_lead_s:.3f} s" if self.grip_lead_s > 0 else "")
     )
 
 
@@ -784,6 +808,45 @@ def detection_time(frame: Frame, est: Estimate, readout_s: float) -> float:
   return frame.t_capture + (row / max(frame.image.shape[0] - 1, 1) - 0.5) * readout_s
 
 
+def speed_mm_s(mk: _Marker, horizon_s: float, model: str = "velocity") -> float:
+  """The marker ``mk``'s velocity ``horizon_s`` after its capture, under ``model`` (the
+  derivative of ``predict_mm``)."""
+  if model == "velocity":
+    return mk.vel_mm_s
+  v, a = mk.fit_vel_mm_s, mk.acc_mm_s2
+  if a * v < 0 and horizon_s >= -v / a:  # decelerating: stopped by then
+    return 0.0
+  return v + a * horizon_s
+
+
+GRIP_LEAD_MIN_S, GRIP_LEAD_MAX_S = 0.02, 0.6
+"""The range ``adapt_lead`` keeps the lead in."""
+GRIP_LEAD_STEP_S = 0.05
+"""The most ``adapt_lead`` moves the lead after one trial."""
+MIN_GRIP_SPEED_MM_S = 20.0
+"""Slower at the grip and the final position tells nothing of the grip's timing."""
+
+
+def adapt_lead(lead_s: float, offset_mm: float, speed_mm_s: float, gain: float) -> float:
+  """The next trial's lead, from this trial's final position past the goal along the travel
+  (``offset_mm``; negative: short of it) and the object's speed along it at the grip.
+
+  Gripping dt earlier leaves the object about speed * dt further back, so the grip came
+  ``offset_mm / speed_mm_s`` late and the lead grows by ``gain`` times that, at most
+  ``GRIP_LEAD_STEP_S``, within [``GRIP_LEAD_MIN_S``, ``GRIP_LEAD_MAX_S``]. A non-finite input,
+  or an object slower than ``MIN_GRIP_SPEED_MM_S`` at the grip, leaves the lead as it is.
+  """
+  if not (
+    gain > 0
+    and math.isfinite(offset_mm)
+    and math.isfinite(speed_mm_s)
+    and speed_mm_s >= MIN_GRIP_SPEED_MM_S
+  ):
+    return lead_s
+  step = float(np.clip(gain * offset_mm / speed_mm_s, -GRIP_LEAD_STEP_S, GRIP_LEAD_STEP_S))
+  return float(np.clip(lead_s + step, GRIP_LEAD_MIN_S, GRIP_LEAD_MAX_S))
+
+
 def predict_mm(mk: _Marker, horizon_s: float, model: str = "velocity") -> float:
   """Where the marker ``mk`` will be ``horizon_s`` after its capture, under ``model``."""
   if model == "velocity":
@@ -851,6 +914,9 @@ class Controller:
   ):
     self.policy, self.link, self.camera, self.estimator = policy, link_, camera, estimator
     self.cfg = cfg
+    self.grip_lead_s = cfg.grip_lead_s
+    """The lead the next trial grips with: ``cfg.grip_lead_s``, then learnt when
+    ``cfg.grip_lead_gain`` > 0."""
     self.clock = clock or ScaledClock(1.0)
     self.log = log
     self.obs = observation_fn(policy.metadata["obs_names"])
@@ -1027,6 +1093,7 @@ class Controller:
     t_grip = t_phase = math.nan
     direction = math.nan
     overshoot, last_pos = 0.0, math.nan
+    lead, v_grip = self.grip_lead_s, math.nan
     ticks = holds = stops = frames = detected = 0
     stop_reason = ""
     returned = False
@@ -1060,15 +1127,16 @@ class Controller:
         stop_reason = self.safety.watchdog.stop_reason or ""
       elif phase == Phase.APPROACH:
         if fresh and start_rad is not None:
-          if cfg.grip_lead_s > 0:
+          if lead > 0:
             # Reached or passed: a fast object's prediction can jump over the 20 mm window
             # between two frames, and waiting would only grip further past the goal.
-            predicted = predict_mm(mk, now - mk.t_capture + cfg.grip_lead_s, cfg.grip_model)
+            predicted = predict_mm(mk, now - mk.t_capture + lead, cfg.grip_model)
             reached = direction * (predicted - goal_mm) >= -cfg.grip_radius_mm
           else:
             reached = abs(mk.pos_mm - goal_mm) <= cfg.grip_radius_mm
           if reached:
             phase, grip, t_grip, t_phase = Phase.GRIP, 1.0, now, now
+            v_grip = direction * speed_mm_s(mk, now - mk.t_capture, cfg.grip_model)
             target = float(np.clip(angle, -self.pd.limit_rad, self.pd.limit_rad))
           else:
             p0 = time.perf_counter()
@@ -1162,8 +1230,11 @@ class Controller:
 
     stopped = phase == Phase.STOPPED
     final = abs(last_pos - goal_mm) if not math.isnan(last_pos) else math.nan
+    offset = direction * (last_pos - goal_mm)  # NaN without a marker
     gripped = not math.isnan(t_grip)
     outcome = "stopped" if stopped else ("done" if gripped else "timeout")
+    if gripped and not stopped:
+      self.grip_lead_s = adapt_lead(lead, offset, v_grip, cfg.grip_lead_gain)
     return TrialSummary(
       trial=trial,
       goal_mm=goal_mm,
@@ -1183,6 +1254,9 @@ class Controller:
       returned=returned,
       final_wrist_rad=angle,
       stop_reason=stop_reason,
+      grip_lead_s=lead,
+      final_offset_mm=offset,
+      grip_speed_mm_s=v_grip,
     )
 
 
@@ -1222,6 +1296,7 @@ SEED_STRIDE = 100003
 CONTROLLER_FLAGS = {
   **{f: f for f in ("kp", "kd", "ki", "hold_s", "stop_s", "grip_lead_s", "grip_model")},
   **{f: f for f in ("fit_frames", "grip_s", "approach_timeout_s", "return_timeout_s")},
+  "grip_lead_gain": "grip_lead_gain",
   "readout_s": "readout_s",
   "return_tol_rad": "return_tol_rad",
   "i_limit_rad": "i_limit",
@@ -1319,6 +1394,13 @@ def build_parser() -> argparse.ArgumentParser:
     "acceleration (least squares over --fit-frames detections)",
   )
   p.add_argument("--fit-frames", type=int, default=d.fit_frames, help="the accel model's window")
+  p.add_argument(
+    "--grip-lead-gain",
+    type=float,
+    default=d.grip_lead_gain,
+    help="learn the lead from trial to trial, from where each gripped object ended (0: a fixed "
+    "lead; at most 1; needs --grip-lead-s > 0, the first trial's lead)",
+  )
   p.add_argument(
     "--readout-s",
     type=float,
