@@ -743,6 +743,7 @@ def test_cli_controller_and_robot_processes(tmp_path, tilt_path):
         f"--summary={logs / 'summary.jsonl'}",
         "--grip-lead-s=0.15",
         "--grip-model=accel",
+        "--grip-lead-gain=0.25",
         "--return-timeout-s=0.3",
       ],
       capture_output=True,
@@ -768,6 +769,10 @@ def test_cli_controller_and_robot_processes(tmp_path, tilt_path):
   assert len(truth) == 1 and summary["outcome"] == "done" and truth[0]["gripped"] == "True"
   # The two processes agree: the controller's estimate of where the object ended is the truth.
   assert abs(summary["final_error_mm"] - float(truth[0]["final_error_mm"])) < 1.0
+  # The lead it learnt from that trial, for the next one (--grip-lead-gain through the CLI).
+  learnt = run.adapt_lead(0.15, summary["final_offset_mm"], summary["grip_speed_mm_s"], 0.25)
+  assert summary["grip_lead_s"] == 0.15
+  assert f"learnt lead {learnt:.3f} s" in ctrl.stdout, ctrl.stdout
 
 
 def test_keyboard_cli_reads_a_pipe():

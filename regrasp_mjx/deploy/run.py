@@ -1525,7 +1525,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(
       f"success {ok}/{len(results)}; commands sent {ctrl.counts['commands_sent']}, "
       f"feedback accepted {ep.receiver.counts['accepted']}, dropped {ep.receiver.dropped}, "
-      f"overruns {ctrl.counts['overruns']}",
+      f"overruns {ctrl.counts['overruns']}"
+      + (f"; learnt lead {ctrl.grip_lead_s:.3f} s" if cfg.grip_lead_gain > 0 else ""),
       flush=True,
     )
   return code
