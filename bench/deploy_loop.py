@@ -213,7 +213,7 @@ def stats(summaries: list[dict], truth: list[dict], rows: list[dict]) -> dict:
     "gripped": float(gripped.mean()),
     "stopped": int(sum(s["outcome"] == "stopped" for s in summaries)),
     # Per trial, in order: the lead it gripped with (learnt with --grip-lead-gain) and the truth.
-    "trial_grip_lead_s": [s.get("grip_lead_s", 0.0) for s in summaries],
+    "trial_grip_lead_s": [s["grip_lead_s"] for s in summaries],
     "trial_true_success": [int(v) for v in true_ok],
     "true_final_error_mm_median": float(np.median(err)),
     "true_overshoot_mm_mean": float(over.mean()),

@@ -560,8 +560,9 @@ def test_a_late_grip_lengthens_the_next_trials_lead(gentle_tilt):
   # grips late, and the second trial grips with the lead adapt_lead makes of the first's end.
   # 14 probes (2026-12-20): the first ended 7.5-20.2 mm past the goal. At 0.1 s the object slid
   # off the palm once in 40 runs, out of the camera's view (its last estimate 57 mm, truth 440).
-  cfg = run.ControllerConfig(**{**FAST, "grip_lead_s": 0.125, "grip_model": "accel"})
-  cfg = dataclasses.replace(cfg, grip_lead_gain=1.0)
+  cfg = run.ControllerConfig(
+    **{**FAST, "grip_lead_s": 0.125, "grip_model": "accel", "grip_lead_gain": 1.0}
+  )
   robot_cfg = simrobot.SimRobotConfig(grip_latency_s=0.05)
   with (
     serving(cfg=robot_cfg) as robot,

@@ -808,15 +808,19 @@ def detection_time(frame: Frame, est: Estimate, readout_s: float) -> float:
   return frame.t_capture + (row / max(frame.image.shape[0] - 1, 1) - 0.5) * readout_s
 
 
+def _until_stopped(v: float, a: float, horizon_s: float) -> float:
+  """``horizon_s``, or sooner the time a decelerating object (``a`` against ``v``) takes to
+  stop: it goes no further after."""
+  return min(horizon_s, -v / a) if a * v < 0 else horizon_s
+
+
 def speed_mm_s(mk: _Marker, horizon_s: float, model: str = "velocity") -> float:
   """The marker ``mk``'s velocity ``horizon_s`` after its capture, under ``model`` (the
-  derivative of ``predict_mm``)."""
+  derivative of ``predict_mm``; 0 once a decelerating object has stopped)."""
   if model == "velocity":
     return mk.vel_mm_s
   v, a = mk.fit_vel_mm_s, mk.acc_mm_s2
-  if a * v < 0 and horizon_s >= -v / a:  # decelerating: stopped by then
-    return 0.0
-  return v + a * horizon_s
+  return v + a * _until_stopped(v, a, horizon_s)
 
 
 GRIP_LEAD_MIN_S, GRIP_LEAD_MAX_S = 0.02, 0.6
@@ -852,9 +856,8 @@ def predict_mm(mk: _Marker, horizon_s: float, model: str = "velocity") -> float:
   if model == "velocity":
     return mk.pos_mm + mk.vel_mm_s * horizon_s
   v, a = mk.fit_vel_mm_s, mk.acc_mm_s2
-  if a * v < 0:  # decelerating: it stops after -v / a and goes no further
-    horizon_s = min(horizon_s, -v / a)
-  return mk.pos_mm + v * horizon_s + 0.5 * a * horizon_s * horizon_s
+  h = _until_stopped(v, a, horizon_s)
+  return mk.pos_mm + v * h + 0.5 * a * h * h
 
 
 class _Feedback(NamedTuple):
@@ -1229,8 +1232,8 @@ class Controller:
       self._wait_until(t_next)
 
     stopped = phase == Phase.STOPPED
-    final = abs(last_pos - goal_mm) if not math.isnan(last_pos) else math.nan
     offset = direction * (last_pos - goal_mm)  # NaN without a marker
+    final = abs(offset)
     gripped = not math.isnan(t_grip)
     outcome = "stopped" if stopped else ("done" if gripped else "timeout")
     if gripped and not stopped:
