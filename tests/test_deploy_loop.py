@@ -540,9 +540,13 @@ def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead, exposure_s, read
     tries.append(s.line())
     if truth.success:
       break
-  assert truth.success and s.success, (tries, truth)
-  # The camera chain measures the truth: the object rests in the grip at the end.
+  assert truth.success, (tries, truth)
+  # The camera chain measures the truth: the object rests in the grip at the end. Within that
+  # 1 mm the two can fall either side of the window's edge (truth 9.91 mm, estimate 10.12 mm
+  # once in 18 runs of this file, 2026-12-20), so the verdicts agree only away from it.
   assert abs(s.final_error_mm - truth.final_error_mm) < 1.0
+  if abs(truth.final_error_mm - cfg.grip_radius_mm) >= 1.0:
+    assert s.success, (tries, truth)
   assert s.detected >= 0.95 * s.frames > 0
   assert sum(r["mode"] == "run" for r in rows) >= 0.8 * len(rows)
   lat = np.nanmedian([r["frame_latency_s"] for r in rows])
