@@ -368,7 +368,7 @@ def test_the_lead_learns_from_where_the_object_ended():
   assert run.adapt_lead(0.15, 15.0, 300.0, 0.5) == pytest.approx(0.175)
   assert run.adapt_lead(0.2, -6.0, 120.0, 0.5) == pytest.approx(0.175)  # short: earlier
   assert run.adapt_lead(0.15, 60.0, 100.0, 1.0) == pytest.approx(0.15 + run.GRIP_LEAD_STEP_S)
-  assert run.adapt_lead(0.58, 9.0, 100.0, 1.0) == run.GRIP_LEAD_MAX_S
+  assert run.adapt_lead(run.GRIP_LEAD_MAX_S - 0.02, 9.0, 100.0, 1.0) == run.GRIP_LEAD_MAX_S
   assert run.adapt_lead(0.03, -9.0, 100.0, 1.0) == run.GRIP_LEAD_MIN_S
   # Nothing to learn from: no gain, a slow object, no final estimate, no speed.
   for offset, speed, gain in ((15.0, 300.0, 0.0), (15.0, 19.0, 0.5), (math.nan, 300.0, 0.5)):

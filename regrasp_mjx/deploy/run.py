@@ -823,8 +823,10 @@ def speed_mm_s(mk: _Marker, horizon_s: float, model: str = "velocity") -> float:
   return v + a * _until_stopped(v, a, horizon_s)
 
 
-GRIP_LEAD_MIN_S, GRIP_LEAD_MAX_S = 0.02, 0.6
-"""The range ``adapt_lead`` keeps the lead in."""
+GRIP_LEAD_MIN_S, GRIP_LEAD_MAX_S = 0.02, 1.5
+"""The range ``adapt_lead`` keeps the lead in. The velocity rule under a 100 ms camera needs
+about 1 s (its straight-line prediction falls behind an accelerating object), so the top is
+well above a hand's closing time."""
 GRIP_LEAD_STEP_S = 0.05
 """The most ``adapt_lead`` moves the lead after one trial."""
 MIN_GRIP_SPEED_MM_S = 20.0
