@@ -174,6 +174,10 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
       deploy_with(grip_lead_gain="0.5"),
       "--grip-lead-gain: grip_lead_gain needs a first lead, grip_lead_s > 0",
     ),
+    (
+      deploy_with(grip_lead_s="2", grip_lead_gain="0.5"),
+      "--grip-lead-s: grip_lead_s must be in 0.02-1.5 s to be learnt",
+    ),
     (deploy_with(i_limit="-1"), "--i-limit: i_limit_rad must be finite and >= 0, got -1.0"),
     (deploy_with(robot=nohost + ":5"), f"--robot {nohost}:5: cannot resolve host '{nohost}'"),
     (deploy_with(robot="nocolon"), "--robot: expected HOST:PORT, got 'nocolon'"),

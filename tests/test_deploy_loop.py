@@ -380,6 +380,11 @@ def test_the_lead_learns_from_where_the_object_ended():
     run.ControllerConfig(grip_lead_gain=0.5)
   with pytest.raises(ValueError, match="grip_lead_gain must be finite and >= 0, got -0.5"):
     run.ControllerConfig(grip_lead_s=0.15, grip_lead_gain=-0.5)
+  with pytest.raises(
+    ValueError, match=r"grip_lead_s must be in 0.02-1.5 s to be learnt .* got 2.0 "
+  ):
+    run.ControllerConfig(grip_lead_s=2.0, grip_lead_gain=0.5)
+  run.ControllerConfig(grip_lead_s=2.0)  # a fixed lead is the user's to choose
 
 
 def _number_fields(cls):

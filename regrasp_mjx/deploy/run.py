@@ -664,6 +664,11 @@ class ControllerConfig:
         "grip_lead_gain needs a first lead, grip_lead_s > 0 (0 is the paper's rule, which has "
         f"no lead to learn), got grip_lead_gain {self.grip_lead_gain} with grip_lead_s 0"
       )
+    if self.grip_lead_gain > 0 and not GRIP_LEAD_MIN_S <= self.grip_lead_s <= GRIP_LEAD_MAX_S:
+      raise ValueError(
+        f"grip_lead_s must be in {GRIP_LEAD_MIN_S}-{GRIP_LEAD_MAX_S} s to be learnt (the range "
+        f"a learnt lead stays in), got {self.grip_lead_s} with grip_lead_gain {self.grip_lead_gain}"
+      )
 
 
 class Phase:
