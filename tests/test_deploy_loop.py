@@ -597,6 +597,36 @@ def test_a_late_grip_lengthens_the_next_trials_lead(gentle_tilt):
   assert_only_valid_messages(tap.sent)
 
 
+def test_an_object_that_slid_off_after_the_grip_still_lengthens_the_lead(gentle_tilt):
+  # The fingers start 1 s after the command: the object slides off the palm's end and out of
+  # the camera's view, and the trial (its return given time enough) stops on the marker before
+  # it ends. Its last estimate, past the goal, is
+  # a lower bound on how late the grip was, and the lead learns from it (it learnt nothing from
+  # such trials before: bench/results/deploy_loop_adapt_15fps100ms_fit6_cap1.5_20261220b.json,
+  # 9 of 30 stopped so, the lead held for up to 5 trials at a time).
+  cfg = run.ControllerConfig(
+    **{
+      **FAST,
+      "grip_lead_s": 0.125,
+      "grip_model": "accel",
+      "grip_lead_gain": 1.0,
+      "return_timeout_s": 3.0,
+    }
+  )
+  with (
+    serving(cfg=simrobot.SimRobotConfig(grip_latency_s=1.0)) as robot,
+    controller(robot, gentle_tilt, cfg) as (ctrl, tap, rows),
+  ):
+    s = ctrl.run_trial(40.0, seed=1, trial=0)
+    robot.stop()
+  assert s.outcome == "stopped" and s.stop_reason == "marker" and s.gripped, s.line()
+  assert s.final_offset_mm > 0 and s.grip_speed_mm_s > run.MIN_GRIP_SPEED_MM_S, s
+  assert robot.trials[0].final_error_mm > s.final_offset_mm + 50.0  # far past its last sighting
+  assert ctrl.grip_lead_s == run.adapt_lead(0.125, s.final_offset_mm, s.grip_speed_mm_s, 1.0)
+  assert ctrl.grip_lead_s > 0.125
+  assert_only_valid_messages(tap.sent)
+
+
 @pytest.mark.parametrize("loss", [0.01, 0.1, 0.5])
 def test_lossy_link_never_yields_a_bad_or_stale_command(tilt, loss):
   imp = link.Impairments(loss=loss, duplicate=0.1, reorder=0.1, corrupt=0.05, truncate=0.05)

@@ -589,9 +589,10 @@ class ControllerConfig:
   """Detections the ``accel`` model's fit uses (at least 3; fewer recent ones: velocity only)."""
   grip_lead_gain: float = 0.0
   """Learn the lead from trial to trial (``adapt_lead``; 0: a fixed lead). After a trial that
-  gripped and did not stop, the lead grows by this gain times the time the object's final
-  position says the grip came late: how far it ended past the goal along its travel (negative:
-  short of it) over its speed at the grip. In [0, 1]; needs ``grip_lead_s`` > 0 (the first
+  gripped and did not stop (or stopped on the marker with it last seen past the goal: it slid
+  off the palm), the lead grows by this gain times the time the object's final position says
+  the grip came late: how far it ended past the goal along its travel (negative: short of it)
+  over its speed at the grip. In [0, 1]; needs ``grip_lead_s`` > 0 (the first
   trial's lead). The lead that suits a hand is its time from the grip command to a clamped
   object (docs/DEPLOY_LOOP.md, "Constant acceleration")."""
   readout_s: float = 0.0
@@ -1243,7 +1244,11 @@ class Controller:
     final = abs(offset)
     gripped = not math.isnan(t_grip)
     outcome = "stopped" if stopped else ("done" if gripped else "timeout")
-    if gripped and not stopped:
+    # An object lost from view after the grip, last seen past the goal, slid off the palm: the
+    # grip came later than its last estimate tells (a lower bound on the offset), so it still
+    # says "later". Any other stop says nothing of the grip's timing.
+    slid_off = stopped and stop_reason == "marker" and offset > 0
+    if gripped and (not stopped or slid_off):
       self.grip_lead_s = adapt_lead(lead, offset, v_grip, cfg.grip_lead_gain)
     return TrialSummary(
       trial=trial,
