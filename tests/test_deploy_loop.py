@@ -47,6 +47,8 @@ ENV = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTH
 # hand-built policy succeed at 30 fps / 30 ms; short return timeouts keep trials short (the P
 # law never fully returns).
 FAST = dict(grip_lead_s=0.15, return_timeout_s=0.3, stop_linger_s=0.3)
+# The learnt-lead loop tests: the accel rule from a 0.125 s lead, learning at full gain.
+LEARN_FROM_0125 = {**FAST, "grip_lead_s": 0.125, "grip_model": "accel", "grip_lead_gain": 1.0}
 
 
 @pytest.fixture(scope="module")
@@ -548,7 +550,7 @@ def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead, exposure_s, read
   assert truth.success, (tries, truth)
   # The camera chain measures the truth: the object rests in the grip at the end. Within that
   # 1 mm the two can fall either side of the window's edge (truth 9.91 mm, estimate 10.12 mm
-  # once in 18 runs of this file, 2026-12-20), so the verdicts agree only away from it.
+  # once in 30 runs of this file, 2026-12-20), so the verdicts agree only away from it.
   assert abs(s.final_error_mm - truth.final_error_mm) < 1.0
   if abs(truth.final_error_mm - cfg.grip_radius_mm) >= 1.0:
     assert s.success, (tries, truth)
@@ -569,9 +571,7 @@ def test_a_late_grip_lengthens_the_next_trials_lead(gentle_tilt):
   # grips late, and the second trial grips with the lead adapt_lead makes of the first's end.
   # 14 probes (2026-12-20): the first ended 7.5-20.2 mm past the goal. At 0.1 s the object slid
   # off the palm once in 40 runs, out of the camera's view (its last estimate 57 mm, truth 440).
-  cfg = run.ControllerConfig(
-    **{**FAST, "grip_lead_s": 0.125, "grip_model": "accel", "grip_lead_gain": 1.0}
-  )
+  cfg = run.ControllerConfig(**LEARN_FROM_0125)
   robot_cfg = simrobot.SimRobotConfig(grip_latency_s=0.05)
   with (
     serving(cfg=robot_cfg) as robot,
@@ -600,19 +600,10 @@ def test_a_late_grip_lengthens_the_next_trials_lead(gentle_tilt):
 def test_an_object_that_slid_off_after_the_grip_still_lengthens_the_lead(gentle_tilt):
   # The fingers start 1 s after the command: the object slides off the palm's end and out of
   # the camera's view, and the trial (its return given time enough) stops on the marker before
-  # it ends. Its last estimate, past the goal, is
-  # a lower bound on how late the grip was, and the lead learns from it (it learnt nothing from
-  # such trials before: bench/results/deploy_loop_adapt_15fps100ms_fit6_cap1.5_20261220b.json,
-  # 9 of 30 stopped so, the lead held for up to 5 trials at a time).
-  cfg = run.ControllerConfig(
-    **{
-      **FAST,
-      "grip_lead_s": 0.125,
-      "grip_model": "accel",
-      "grip_lead_gain": 1.0,
-      "return_timeout_s": 3.0,
-    }
-  )
+  # it ends. Its last estimate, past the goal, is a lower bound on how late the grip was, and
+  # the lead learns from it (stopped trials taught nothing before: 9 of 30 stopped so in
+  # bench/results/deploy_loop_adapt_15fps100ms_fit6_cap1.5_20261220b.json).
+  cfg = run.ControllerConfig(**{**LEARN_FROM_0125, "return_timeout_s": 3.0})
   with (
     serving(cfg=simrobot.SimRobotConfig(grip_latency_s=1.0)) as robot,
     controller(robot, gentle_tilt, cfg) as (ctrl, tap, rows),

@@ -592,9 +592,9 @@ class ControllerConfig:
   gripped and did not stop (or stopped on the marker with it last seen past the goal: it slid
   off the palm), the lead grows by this gain times the time the object's final position says
   the grip came late: how far it ended past the goal along its travel (negative: short of it)
-  over its speed at the grip. In [0, 1]; needs ``grip_lead_s`` > 0 (the first
-  trial's lead). The lead that suits a hand is its time from the grip command to a clamped
-  object (docs/DEPLOY_LOOP.md, "Constant acceleration")."""
+  over its speed at the grip. In [0, 1]; needs ``grip_lead_s`` in [``GRIP_LEAD_MIN_S``,
+  ``GRIP_LEAD_MAX_S``] (the first trial's lead). The lead that suits a hand is its time from
+  the grip command to a clamped object (docs/DEPLOY_LOOP.md, "Constant acceleration")."""
   readout_s: float = 0.0
   """The camera's rolling-shutter readout, top row to bottom row: each detection is timed at
   its marker's row, ``t_capture + (row / (H - 1) - 0.5) * readout_s`` (``row`` the mean of the
