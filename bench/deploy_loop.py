@@ -6,7 +6,8 @@
 For each grip rule in ``--grip-lead-s`` (0: grip on the estimate, the paper's rule; 0.3: grip
 once the position predicted over the measured latency plus 0.3 s, the fingers' closing and the
 slide while they clamp, has reached the goal's window; extrapolated as ``--grip-model`` says:
-constant velocity, or constant acceleration fitted over ``--fit-frames`` detections), it runs
+constant velocity, constant acceleration fitted over ``--fit-frames`` detections, or ``tilt``,
+the rail's slide from the wrist's angle, which aims at the goal itself), it runs
 ``python -m regrasp_mjx.deploy.simrobot`` and ``python -m regrasp_mjx.deploy.run`` as separate
 processes (with ``--pin``, on cores 1 and 0 through ``taskset``), ``--trials`` random-goal
 trials at the given camera rate and latency (0 skips them), then ``--grid-trials`` trials per
@@ -39,6 +40,7 @@ import argparse
 import csv
 import datetime
 import json
+import math
 import os
 import pathlib
 import platform
@@ -142,10 +144,15 @@ def run_cell(
       f"--grip-model={args.grip_model}",
       f"--grip-lead-gain={args.grip_lead_gain}",
       f"--fit-frames={args.fit_frames}",
+      f"--slide-noise-mm={args.slide_noise_mm}",
       f"--readout-s={readout_s}",
       f"--realtime-factor={k}",
       "--reset-after-stop",
     ]
+    if args.slide_friction is not None:
+      ctrl_cmd.append(f"--slide-friction={args.slide_friction}")
+    if args.slide_learn:
+      ctrl_cmd.append("--slide-learn")
     t0 = time.monotonic()
     ctrl = subprocess.run(
       _pinned(ctrl_cmd, 0 if pin else None),
@@ -178,12 +185,21 @@ def run_cell(
     "grip_lead_s": lead,
     "grip_model": args.grip_model,
     "fit_frames": args.fit_frames,
+    "slide_friction": args.slide_friction,
+    "slide_noise_mm": args.slide_noise_mm,
+    "slide_learn": args.slide_learn,
     "grip_lead_gain": args.grip_lead_gain,
     "robot_grip_latency_s": args.grip_latency_s,
     "hold_s": hold_s,
     "trials": trials,
     "wall_s": wall,
   }
+
+
+def _offset(t: dict) -> float:
+  """The truth row's final position past its goal along the travel from the start (0 mm)."""
+  goal = float(t["goal_mm"])
+  return round(math.copysign(1.0, goal) * (float(t["final_mm"]) - goal), 2)
 
 
 def _f(rows, key) -> np.ndarray:
@@ -215,6 +231,13 @@ def stats(summaries: list[dict], truth: list[dict], rows: list[dict]) -> dict:
     # Per trial, in order: the lead it gripped with (learnt with --grip-lead-gain) and the truth.
     "trial_grip_lead_s": [s["grip_lead_s"] for s in summaries],
     "trial_true_success": [int(v) for v in true_ok],
+    # The controller's outcome (with the stop's reason), the truth's final position past the
+    # goal along the travel (negative: short of it) and the tilt model's fitted friction.
+    "trial_outcome": [
+      s["outcome"] + (f":{s['stop_reason']}" if s.get("stop_reason") else "") for s in summaries
+    ],
+    "trial_true_offset_mm": [_offset(t) for t in truth[:n]],
+    "trial_slide_friction": [s.get("slide_friction", float("nan")) for s in summaries],
     "true_final_error_mm_median": float(np.median(err)),
     "true_overshoot_mm_mean": float(over.mean()),
     "time_to_grip_s_mean": float(np.mean(tg)) if tg else float("nan"),
@@ -292,6 +315,23 @@ def main(argv: list[str] | None = None) -> int:
     help="learn the lead from trial to trial, starting from each --grip-lead-s (the "
     "controller's --grip-lead-gain; 0: fixed leads)",
   )
+  p.add_argument(
+    "--slide-friction",
+    type=float,
+    default=ControllerConfig.slide_friction,
+    help="the tilt model's prior friction (the controller's --slide-friction; default none)",
+  )
+  p.add_argument(
+    "--slide-noise-mm",
+    type=float,
+    default=ControllerConfig.slide_noise_mm,
+    help="the tilt model's detection noise (the controller's --slide-noise-mm)",
+  )
+  p.add_argument(
+    "--slide-learn",
+    action="store_true",
+    help="carry each trial's fitted friction into the next prior (the controller's flag)",
+  )
   p.add_argument("--kp", type=float, default=0.1)
   p.add_argument("--ki", type=float, default=2.0, help="integral gain (grip and return), 1/s")
   p.add_argument(
@@ -365,6 +405,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{c['frame_latency_ms_median']:.1f} ms; {c['wall_s']:.0f} s",
         flush=True,
       )
+      if args.grip_model == "tilt":  # the fitted friction, trial by trial
+        print("  friction " + " ".join(f"{v:.3f}" for v in c["trial_slide_friction"]), flush=True)
       if args.grip_lead_gain > 0:  # the learnt lead, and the truth, trial by trial
         print(
           "  leads "

@@ -178,6 +178,14 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
       deploy_with(grip_lead_s="2", grip_lead_gain="0.5"),
       "--grip-lead-s: grip_lead_s must be in 0.02-1.5 s to be learnt",
     ),
+    (
+      deploy_with(slide_friction="2"),
+      "--slide-friction: slide_friction must be in [0, 1.2] or None, got 2.0",
+    ),
+    (
+      deploy_with(slide_noise_mm="0"),
+      "--slide-noise-mm: slide_noise_mm must be finite and > 0, got 0.0",
+    ),
     (deploy_with(i_limit="-1"), "--i-limit: i_limit_rad must be finite and >= 0, got -1.0"),
     (deploy_with(robot=nohost + ":5"), f"--robot {nohost}:5: cannot resolve host '{nohost}'"),
     (deploy_with(robot="nocolon"), "--robot: expected HOST:PORT, got 'nocolon'"),

@@ -618,6 +618,41 @@ def test_an_object_that_slid_off_after_the_grip_still_lengthens_the_lead(gentle_
   assert_only_valid_messages(tap.sent)
 
 
+def test_the_tilt_model_grips_at_the_goal_behind_a_slow_late_camera(tilt):
+  # 15 fps and 100 ms: a frame is 0.1-0.17 s old, and the object covers the goal's 40 mm in
+  # about 0.3 s from its breakaway. The tilt model follows it from the wrist's feedback; its
+  # friction comes from the first trial's detections (no prior), and with slide_learn the
+  # second trial starts from what the first learnt.
+  tilt_cfg = {"grip_model": "tilt", "hold_s": 0.25, "stop_s": 0.6, "slide_learn": True}
+  cfg = run.ControllerConfig(**{**FAST, **tilt_cfg})
+  robot_cfg = simrobot.SimRobotConfig(camera_fps=15.0, camera_latency_s=0.1)
+  with (
+    serving(cfg=robot_cfg) as robot,
+    controller(robot, tilt, cfg) as (ctrl, tap, rows),
+  ):
+    first = ctrl.run_trial(40.0, seed=1, trial=0)
+    second = ctrl.run_trial(-35.0, seed=2, trial=1)
+    robot.stop()
+  for s, truth in zip((first, second), robot.trials, strict=True):
+    assert s.outcome == "done" and truth.success, (s.line(), truth)
+    assert s.slide_friction == pytest.approx(0.3, abs=0.01), s.line()
+  assert ctrl.slide_friction == second.slide_friction
+  assert f"friction {first.slide_friction:.3f}" in first.line()
+  # In real time, every tick of the second trial's approach (from the learnt prior on), the
+  # model's position matched what the camera saw at that time, frames that came 0.1 s later.
+  rows = [r for r in rows if r["trial"] == 1]
+  det = {(r["t_s"] - r["marker_age_s"], r["marker_mm"]) for r in rows if r["detected"]}
+  t_det, p_det = (np.array(v) for v in zip(*sorted(det), strict=True))
+  # (Before its first detection, and the first 0.1 s after it, the model may have no rest
+  # position yet.)
+  model = [(r["t_s"], r["slide_mm"]) for r in rows if r["phase"] == "approach"]
+  errors = [
+    abs(p - np.interp(t, t_det, p_det)) for t, p in model if t_det[0] + 0.1 <= t <= t_det[-1]
+  ]
+  assert len(errors) > 50 and max(errors) < 2.0, (len(errors), max(errors))
+  assert_only_valid_messages(tap.sent)
+
+
 @pytest.mark.parametrize("loss", [0.01, 0.1, 0.5])
 def test_lossy_link_never_yields_a_bad_or_stale_command(tilt, loss):
   imp = link.Impairments(loss=loss, duplicate=0.1, reorder=0.1, corrupt=0.05, truncate=0.05)

@@ -68,7 +68,7 @@ import numpy as np
 
 from regrasp_mjx import cmdline, io
 from regrasp_mjx.deploy import camera as camera_lib
-from regrasp_mjx.deploy import link, pd, protocol
+from regrasp_mjx.deploy import link, pd, protocol, slide
 from regrasp_mjx.deploy.calibrate import CameraCalibration
 from regrasp_mjx.deploy.marker import Estimate, MarkerEstimator
 from regrasp_mjx.deploy.policy import NumpyPolicy, load_policy, save_policy
@@ -578,15 +578,34 @@ class ControllerConfig:
   estimated motion over the frame's measured age plus the lead. With the ``accel`` model the
   lead is the hand's time from the grip command to a clamped object (0.15 s for the simulated
   robot's fingers; 20/20 from 0.125 to 0.175 s at 30 fps / 30 ms); the ``velocity`` model,
-  which leaves the acceleration out, needed 0.3 s there (docs/DEPLOY_LOOP.md). See also
-  ``grip_lead_gain``."""
+  which leaves the acceleration out, needed 0.3 s there (docs/DEPLOY_LOOP.md). With the
+  ``tilt`` model too it is the hand's time (0.15 s: 30/30 at 15 fps / 100 ms), and 0 grips on
+  its position now. See also ``grip_lead_gain``."""
   grip_model: str = "velocity"
   """How the predictive grip extrapolates: ``velocity`` (constant velocity, the difference of
-  the last two detections) or ``accel`` (constant acceleration: velocity and acceleration at
+  the last two detections), ``accel`` (constant acceleration: velocity and acceleration at
   the newest detection fitted by least squares over the last ``fit_frames``; a decelerating
-  object is extrapolated no further than where it would stop)."""
+  object is extrapolated no further than where it would stop) or ``tilt`` (the rail's Coulomb
+  slide driven by the wrist's measured angle, ``slide.SlideModel``: its friction fitted to the
+  trial's detections, or ``slide_friction`` while they show the object at rest; the wrist held
+  at its angle over the lead). ``tilt`` sees the object move before the camera does: from the
+  wrist, whose feedback is milliseconds old where a frame is a frame period plus its latency."""
   fit_frames: int = 4
   """Detections the ``accel`` model's fit uses (at least 3; fewer recent ones: velocity only)."""
+  slide_friction: float | None = None
+  """The ``tilt`` model's prior friction coefficient: used while the trial's detections show the
+  object at rest and allow it, so the model can grip before any frame has shown the object
+  moving. None (the default): no grip before the detections show it moving; then its friction
+  is fitted to them."""
+  slide_learn: bool = False
+  """Carry the friction a trial's detections pinned into the next trial's prior (a trial that
+  never showed the object moving can only raise it). Off by default: with a friction that
+  varies from trial to trial, the last object's friction, when lower, made the model grip
+  objects that had not moved yet (6 of 30 at 15 fps / 100 ms, friction 0.2-0.4; 30 of 30 with
+  no prior; docs/DEPLOY_LOOP.md, "The tilt model")."""
+  slide_noise_mm: float = 0.2
+  """The ``tilt`` model's detection noise, one standard deviation (its fit keeps the frictions
+  within 9 noise variances of the best sum of squared residuals)."""
   grip_lead_gain: float = 0.0
   """Learn the lead from trial to trial (``adapt_lead``; 0: a fixed lead). After a trial that
   gripped and did not stop (or stopped on the marker with it last seen past the goal: it slid
@@ -635,6 +654,7 @@ class ControllerConfig:
         "return_tol_rad",
         "reset_timeout_s",
         "reset_retry_s",
+        "slide_noise_mm",
       ),
       non_negative=(
         "kp",
@@ -656,6 +676,9 @@ class ControllerConfig:
       raise ValueError(
         f"grip_model must be one of {', '.join(GRIP_MODELS)}, got {self.grip_model!r}"
       )
+    mu = self.slide_friction
+    if mu is not None and not (math.isfinite(mu) and 0 <= mu <= slide.MU_GRID[-1]):
+      raise ValueError(f"slide_friction must be in [0, {slide.MU_GRID[-1]:g}] or None, got {mu}")
     if not (isinstance(self.fit_frames, int) and self.fit_frames >= 3):
       raise ValueError(f"fit_frames must be an integer >= 3, got {self.fit_frames!r}")
     if self.grip_lead_gain > 1:
@@ -714,6 +737,9 @@ class TrialSummary:
   """The last estimate past the goal along the direction of travel (negative: short of it)."""
   grip_speed_mm_s: float = math.nan
   """The object's speed along its travel at the grip, as the grip model extrapolated it."""
+  slide_friction: float = math.nan
+  """The ``tilt`` model's friction at the trial's end: fitted to the detections up to the
+  grip's (NaN: another model, or the object not seen to move)."""
 
   def line(self) -> str:
     tg = f"grip at {self.time_to_grip_s:.2f} s" if self.gripped else "no grip"
@@ -725,6 +751,7 @@ class TrialSummary:
       f"marker {self.detected}/{self.frames} frames, "
       f"{'returned' if self.returned else 'not returned'} (wrist {self.final_wrist_rad:+.3f} rad)"
       + (f", lead {self.grip_lead_s:.3f} s" if self.grip_lead_s > 0 else "")
+      + (f", friction {self.slide_friction:.3f}" if math.isfinite(self.slide_friction) else "")
     )
 
 
@@ -740,6 +767,7 @@ LOG_COLUMNS = (
   "marker_vel_mm_s",
   "marker_acc_mm_s2",
   "marker_age_s",
+  "slide_mm",
   "frames",
   "detected",
   "frame_latency_s",
@@ -761,7 +789,8 @@ LOG_COLUMNS = (
 )
 """Per tick: times in clock seconds since the trial began (``t_s``) and ages against the
 tick's time; ``tick_s`` is the tick's own compute time and ``frame_s`` the decoding and
-estimating of the frames that arrived since the previous tick (wall seconds); ``*_cpu_s`` are
+estimating of the frames that arrived since the previous tick (wall seconds); ``slide_mm`` is the
+``tilt`` model's position at the tick (NaN: another model, or none fitted); ``*_cpu_s`` are
 the same in this thread's CPU time, which excludes time the process spent descheduled."""
 
 
@@ -781,7 +810,7 @@ class _Marker(NamedTuple):
   """Acceleration from the same fit (0 with fewer than three recent detections)."""
 
 
-GRIP_MODELS = ("velocity", "accel")
+GRIP_MODELS = ("velocity", "accel", "tilt")
 MAX_ACC_MM_S2 = 9810.0
 """|acceleration| the fit may report: gravity's (a rail slide is gravity less friction)."""
 
@@ -928,6 +957,11 @@ class Controller:
     self.grip_lead_s = cfg.grip_lead_s
     """The lead the next trial grips with: ``cfg.grip_lead_s``, then learnt when
     ``cfg.grip_lead_gain`` > 0."""
+    self.slide_friction = cfg.slide_friction
+    """The ``tilt`` model's prior for the next trial: ``cfg.slide_friction``, then learnt with
+    ``cfg.slide_learn``."""
+    self.slide = slide.SlideModel(cfg.slide_noise_mm) if cfg.grip_model == "tilt" else None
+    self._slide_until = math.inf  # detections captured after this are not fitted (the grip's)
     self.clock = clock or ScaledClock(1.0)
     self.log = log
     self.obs = observation_fn(policy.metadata["obs_names"])
@@ -986,6 +1020,8 @@ class Controller:
         if self._min_seq is not None and not protocol.seq_newer(msg.seq, self._min_seq):
           continue
         t_meas = msg.t_send + self._offset()
+        if self.slide is not None and body.faults == 0:
+          self.slide.add_tilt(t_meas, body.wrist_angle_rad)
         if self._fb is None or t_meas >= self._fb.t_meas:
           self._fb = _Feedback(
             body.wrist_angle_rad,
@@ -1042,6 +1078,8 @@ class Controller:
       vel = fit_motion(ts[-2:], ps[-2:])[0]
       fv, acc = fit_motion(ts, ps)
       self._marker = _Marker(pos, t_seen, vel, fv, acc)
+      if self.slide is not None and t_seen <= self._slide_until:
+        self.slide.add_detection(t_seen, pos)
 
   def _wait_until(self, t: float) -> None:
     """Sleeps until clock time ``t``, processing camera frames as they arrive."""
@@ -1094,6 +1132,10 @@ class Controller:
     self._min_capture = ack.t_send + self._offset()
     self._fb, self._marker = None, None
     self._track.clear()
+    if self.slide is not None:
+      self.slide.reset()
+    self._slide_until = math.inf
+    mu_fit: int | None = None
     self.estimator.reset()
     self.safety = self._new_safety()
     self.safety.reset(t_start)
@@ -1132,13 +1174,30 @@ class Controller:
           direction = 1.0 if goal_mm >= mk.pos_mm else -1.0
         overshoot = max(overshoot, direction * (mk.pos_mm - goal_mm))
 
+      slide_mm = slide_v = math.nan
+      if self.slide is not None and fb is not None and phase == Phase.APPROACH:
+        mu_fit = self.slide.fit(self.slide_friction)
+        angle_now = angle + fb.vel_rad_s * (now - fb.t_meas)  # the wrist since its feedback
+        if mu_fit is not None:
+          slide_mm, slide_v = self.slide.predict(mu_fit, now, angle_now, now)
+
       action, t_pol = -1, 0.0
       if self.safety.mode is pd.Mode.STOP and phase != Phase.STOPPED:
         phase, t_phase = Phase.STOPPED, now
         stop_reason = self.safety.watchdog.stop_reason or ""
       elif phase == Phase.APPROACH:
         if fresh and start_rad is not None:
-          if lead > 0:
+          if cfg.grip_model == "tilt":
+            # The model is continuous and its error small (about 1 mm), so it aims at the goal
+            # itself, not the window's near edge: the prediction half a tick on (the grip
+            # comes at the tick nearest the crossing) with the wrist held over the lead.
+            if mu_fit is None:
+              reached = False
+            else:
+              t_end = now + lead + 0.5 * cfg.ctrl_dt_s
+              predicted, _ = self.slide.predict(mu_fit, now, angle_now, t_end)
+              reached = direction * (predicted - goal_mm) >= 0.0
+          elif lead > 0:
             # Reached or passed: a fast object's prediction can jump over the 20 mm window
             # between two frames, and waiting would only grip further past the goal.
             predicted = predict_mm(mk, now - mk.t_capture + lead, cfg.grip_model)
@@ -1147,7 +1206,13 @@ class Controller:
             reached = abs(mk.pos_mm - goal_mm) <= cfg.grip_radius_mm
           if reached:
             phase, grip, t_grip, t_phase = Phase.GRIP, 1.0, now, now
-            v_grip = direction * speed_mm_s(mk, now - mk.t_capture, cfg.grip_model)
+            if cfg.grip_model == "tilt":
+              v_grip = direction * slide_v
+              # The object slides free until the fingers reach it, a lead's time at most:
+              # detections from half of that on are not fitted.
+              self._slide_until = now + 0.5 * lead
+            else:
+              v_grip = direction * speed_mm_s(mk, now - mk.t_capture, cfg.grip_model)
             target = float(np.clip(angle, -self.pd.limit_rad, self.pd.limit_rad))
           else:
             p0 = time.perf_counter()
@@ -1210,6 +1275,7 @@ class Controller:
             "marker_vel_mm_s": mk.vel_mm_s if mk is not None else math.nan,
             "marker_acc_mm_s2": mk.acc_mm_s2 if mk is not None else math.nan,
             "marker_age_s": mk_age,
+            "slide_mm": slide_mm,
             "frames": st[0],
             "detected": st[1],
             "frame_latency_s": st[4],
@@ -1250,6 +1316,14 @@ class Controller:
     slid_off = stopped and stop_reason == "marker" and offset > 0
     if gripped and (not stopped or slid_off):
       self.grip_lead_s = adapt_lead(lead, offset, v_grip, cfg.grip_lead_gain)
+    mu = self.slide.identified() if self.slide is not None else None
+    if self.slide is not None and cfg.slide_learn:
+      # What the detections up to the grip said: the friction, or (seen only at rest) a lower
+      # bound, which raises a prior the object stuck beyond.
+      if mu is not None:
+        self.slide_friction = mu
+      elif self.slide_friction is not None and self.slide.n:
+        self.slide_friction = max(self.slide_friction, self.slide.lower_bound())
     return TrialSummary(
       trial=trial,
       goal_mm=goal_mm,
@@ -1272,6 +1346,7 @@ class Controller:
       grip_lead_s=lead,
       final_offset_mm=offset,
       grip_speed_mm_s=v_grip,
+      slide_friction=math.nan if mu is None else mu,
     )
 
 
@@ -1311,6 +1386,7 @@ SEED_STRIDE = 100003
 CONTROLLER_FLAGS = {
   **{f: f for f in ("kp", "kd", "ki", "hold_s", "stop_s", "grip_lead_s", "grip_model")},
   **{f: f for f in ("fit_frames", "grip_s", "approach_timeout_s", "return_timeout_s")},
+  **{f: f for f in ("slide_friction", "slide_noise_mm", "slide_learn")},
   "grip_lead_gain": "grip_lead_gain",
   "readout_s": "readout_s",
   "return_tol_rad": "return_tol_rad",
@@ -1405,10 +1481,30 @@ def build_parser() -> argparse.ArgumentParser:
     "--grip-model",
     choices=GRIP_MODELS,
     default=d.grip_model,
-    help="the lead's extrapolation: constant velocity (two detections) or constant "
-    "acceleration (least squares over --fit-frames detections)",
+    help="the lead's extrapolation: constant velocity (two detections), constant "
+    "acceleration (least squares over --fit-frames detections) or tilt (the rail's Coulomb "
+    "slide from the wrist's measured angle, its friction fitted to the detections)",
   )
   p.add_argument("--fit-frames", type=int, default=d.fit_frames, help="the accel model's window")
+  p.add_argument(
+    "--slide-friction",
+    type=float,
+    default=d.slide_friction,
+    help="the tilt model's prior friction coefficient, used while the detections show the "
+    "object at rest (default: none, no grip before they show it moving)",
+  )
+  p.add_argument(
+    "--slide-noise-mm",
+    type=float,
+    default=d.slide_noise_mm,
+    help="the tilt model's detection noise, one standard deviation",
+  )
+  p.add_argument(
+    "--slide-learn",
+    action="store_true",
+    help="carry each trial's fitted friction into the next trial's prior (--slide-friction "
+    "the first's): the tilt model may then grip before the frames show the object moving",
+  )
   p.add_argument(
     "--grip-lead-gain",
     type=float,
@@ -1541,7 +1637,12 @@ def main(argv: Sequence[str] | None = None) -> int:
       f"success {ok}/{len(results)}; commands sent {ctrl.counts['commands_sent']}, "
       f"feedback accepted {ep.receiver.counts['accepted']}, dropped {ep.receiver.dropped}, "
       f"overruns {ctrl.counts['overruns']}"
-      + (f"; learnt lead {ctrl.grip_lead_s:.3f} s" if cfg.grip_lead_gain > 0 else ""),
+      + (f"; learnt lead {ctrl.grip_lead_s:.3f} s" if cfg.grip_lead_gain > 0 else "")
+      + (
+        f"; learnt friction {ctrl.slide_friction:.3f}"
+        if ctrl.slide_friction is not None and cfg.slide_learn and cfg.grip_model == "tilt"
+        else ""
+      ),
       flush=True,
     )
   return code

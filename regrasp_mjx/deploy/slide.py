@@ -1,0 +1,229 @@
+"""The rail slide's Coulomb model, driven by the wrist's measured tilt: where the object is now,
+from where a late camera last saw it (docs/DEPLOY_LOOP.md, "The tilt model").
+
+An object that rides the rail (``assets/hand.xml``: a positive wrist angle raises the palm's +y
+end, so the object slides towards -y; the marker's millimetres are that y) obeys
+
+  at rest while |tan(theta)| <= mu;
+  y'' = -g sin(theta) - sign(y') mu g cos(theta) while it slides (and stops when y' reaches 0),
+
+with one friction coefficient ``mu`` for sticking and sliding (MuJoCo's Coulomb friction). The
+wrist's angle comes in the robot's feedback, every control tick and a few milliseconds old; the
+camera's detections come a frame period plus 100 ms or more late. ``SlideModel`` integrates the
+equation from the feedback for a grid of ``mu`` at once, fits ``mu`` and the rest position to
+the detections by least squares, and extrapolates with the wrist held at a given angle.
+
+The fit has one parameter besides the rest position, so a few detections of a moving object
+pin it; an object seen only at rest bounds it from below (it has not broken away yet), and
+``fit`` then takes a prior ``mu`` (the last trial's) if the detections allow it. Left out: the
+palm's rotation (centrifugal ``omega^2 y``, well under 1 % of g sin(theta) at the policy's
+0.4 rad/s), an offset of the wrist's zero from level, and any difference between static and
+sliding friction. On the simulated robot the model fits every trial's detections within 0.1 mm
+rms (docs/DEPLOY_LOOP.md).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+G_MM_S2 = 9810.0
+MU_GRID = np.round(np.arange(0.0, 1.2 + 1e-9, 0.002), 6)
+"""The friction coefficients integrated at once: 0 to 1.2 (tan(0.88) = 1.21, the wrist's limit:
+an object that does not slide there never slides), in steps of 0.002 (about 2 mrad of breakaway
+angle near mu = 0.3)."""
+SUBSTEP_S = 0.005
+"""The integration step between two feedback samples (at most; the wrist's angle is linear
+between samples)."""
+
+
+def _step(s, v, theta: float, h: float, mus):
+  """Advances positions ``s`` and velocities ``v`` (one per ``mus``) by ``h`` seconds at the
+  constant angle ``theta``: a slide decelerates to rest and stays there; a rest breaks away
+  when the drive beats friction."""
+  drive = -G_MM_S2 * math.sin(theta)
+  fric = mus * (G_MM_S2 * math.cos(theta))
+  moving = v != 0.0
+  a = np.where(moving, drive - np.sign(v) * fric, 0.0)
+  breaks = ~moving & (abs(drive) > fric)
+  a = np.where(breaks, drive - math.copysign(1.0, drive) * fric, a)
+  v_new = v + a * h
+  stops = moving & (v_new * v < 0.0)
+  dt = np.where(stops, -v / np.where(stops, a, 1.0), h)
+  return s + v * dt + 0.5 * a * dt * dt, np.where(stops, 0.0, v_new)
+
+
+def advance(s: float, v: float, theta: float, h: float, mu: float) -> tuple[float, float]:
+  """One object's (position, velocity) ``h`` seconds on at the constant angle ``theta``: in
+  closed form, a slide that stops within ``h`` then rests or breaks away the other way."""
+  drive = -G_MM_S2 * math.sin(theta)
+  fric = mu * G_MM_S2 * math.cos(theta)
+  for _ in range(2):
+    if h <= 0:
+      break
+    if v == 0.0:
+      if abs(drive) <= fric:
+        return s, 0.0
+      a = drive - math.copysign(fric, drive)
+      return s + 0.5 * a * h * h, a * h
+    a = drive - math.copysign(fric, v)
+    if a * v < 0 and -v / a < h:  # decelerates to rest within h
+      t_stop = -v / a
+      s, v, h = s + 0.5 * v * t_stop, 0.0, h - t_stop
+      continue
+    return s + v * h + 0.5 * a * h * h, v + a * h
+  return s, v
+
+
+class SlideModel:
+  """Integrates the slide for every ``mus`` from the wrist's angle (``add_tilt``) and fits the
+  camera's detections (``add_detection``) with ``fit``; ``predict`` extrapolates one of them.
+
+  ``noise_mm``: the detections' noise, one standard deviation. ``fit`` keeps the candidates
+  whose sum of squared residuals is within 9 noise variances of the best (a 3-sigma interval
+  for one parameter).
+  """
+
+  def __init__(
+    self, noise_mm: float = 0.2, mus: np.ndarray = MU_GRID, substep_s: float = SUBSTEP_S
+  ):
+    if not (math.isfinite(noise_mm) and noise_mm > 0):
+      raise ValueError(f"noise_mm must be finite and > 0, got {noise_mm}")
+    self.noise_mm = noise_mm
+    self.mus = np.asarray(mus, np.float64)
+    self.substep_s = substep_s
+    self.reset()
+
+  def reset(self) -> None:
+    """A new trial: no wrist history, no detections; the object at rest."""
+    m = self.mus.size
+    self._t: list[float] = []
+    self._theta: list[float] = []
+    self._s: list[np.ndarray] = []
+    self._v: list[np.ndarray] = []
+    self._pending: list[tuple[float, float]] = []
+    self.n = 0
+    self._sp = self._spp = 0.0
+    self._ss, self._sss, self._sps = np.zeros(m), np.zeros(m), np.zeros(m)
+
+  @property
+  def t_last(self) -> float:
+    """The newest wrist sample's time (-inf before the first)."""
+    return self._t[-1] if self._t else -math.inf
+
+  def add_tilt(self, t: float, theta: float) -> None:
+    """The wrist's measured angle ``theta`` (rad) at time ``t``; samples not newer than the last
+    (a reordered datagram) and non-finite ones are ignored."""
+    if not (math.isfinite(t) and math.isfinite(theta)) or t <= self.t_last:
+      return
+    if not self._t:
+      z = np.zeros(self.mus.size)
+      self._t, self._theta, self._s, self._v = [t], [theta], [z], [z]
+      self._flush()
+      return
+    t0, th0 = self._t[-1], self._theta[-1]
+    s, v = self._s[-1], self._v[-1]
+    n = max(1, math.ceil((t - t0) / self.substep_s - 1e-9))
+    h = (t - t0) / n
+    for k in range(n):
+      s, v = _step(s, v, th0 + (theta - th0) * (k + 0.5) / n, h, self.mus)
+    self._t.append(t)
+    self._theta.append(theta)
+    self._s.append(s)
+    self._v.append(v)
+    self._flush()
+
+  def _at(self, t: float) -> np.ndarray:
+    """Every candidate's position at ``t`` (within the history: quadratic between samples, from
+    the velocities at both ends; before the first sample, at rest)."""
+    i = int(np.searchsorted(self._t, t, side="right")) - 1
+    if i < 0:
+      return np.zeros(self.mus.size)
+    if i == len(self._t) - 1:
+      return self._s[i]
+    h = self._t[i + 1] - self._t[i]
+    tau = t - self._t[i]
+    return self._s[i] + self._v[i] * tau + (self._v[i + 1] - self._v[i]) * (tau * tau / (2 * h))
+
+  def add_detection(self, t: float, pos_mm: float) -> None:
+    """The camera saw the object at ``pos_mm`` at time ``t``; a detection newer than the wrist's
+    history waits for the history to reach it."""
+    if math.isfinite(t) and math.isfinite(pos_mm):
+      self._pending.append((t, pos_mm))
+      self._flush()
+
+  def _flush(self) -> None:
+    keep = []
+    for t, p in self._pending:
+      if t > self.t_last:
+        keep.append((t, p))
+        continue
+      s = self._at(t)
+      self.n += 1
+      self._sp += p
+      self._spp += p * p
+      self._ss += s
+      self._sss += s * s
+      self._sps += p * s
+    self._pending = keep
+
+  def sse(self) -> np.ndarray:
+    """Each candidate's sum of squared residuals, its rest position fitted."""
+    n = max(self.n, 1)
+    return (self._spp - 2 * self._sps + self._sss) - (self._sp - self._ss) ** 2 / n
+
+  def consistent(self) -> np.ndarray:
+    """The candidates the detections allow: within 9 noise variances of the best."""
+    e = self.sse()
+    return e <= e.min() + 9.0 * self.noise_mm**2
+
+  def fit(self, prior: float | None = None) -> int | None:
+    """The index into ``mus`` to predict with, or None when the detections cannot say.
+
+    The stickiest candidate ruled out (the object was seen to move): the best. Otherwise the
+    object may still be at rest, and every candidate from ``lower_bound()`` up is as good:
+    ``prior`` (the nearest candidate) if it is among them, else None (it would have moved under
+    the prior, and nothing says when it will)."""
+    if self.n == 0:
+      return None
+    ok = self.consistent()
+    if not ok[-1]:
+      return int(np.argmin(self.sse()))
+    if prior is None:
+      return None
+    i = int(np.argmin(np.abs(self.mus - prior)))
+    return i if i >= self._lower_index(ok) else None
+
+  def _lower_index(self, ok: np.ndarray) -> int:
+    bad = np.flatnonzero(~ok)
+    return int(bad[-1]) + 1 if bad.size else 0
+
+  def identified(self) -> float | None:
+    """``mu`` if the detections pin it (the object was seen to move), else None."""
+    if self.n == 0:
+      return None
+    ok = self.consistent()
+    return None if ok[-1] else float(self.mus[np.argmin(self.sse())])
+
+  def lower_bound(self) -> float:
+    """The smallest ``mu`` from which on every candidate fits (0 without detections): the
+    object had not slid by its last detection at rest."""
+    if self.n == 0:
+      return 0.0
+    return float(self.mus[min(self._lower_index(self.consistent()), self.mus.size - 1)])
+
+  def rest_mm(self, i: int) -> float:
+    """Candidate ``i``'s fitted rest position."""
+    return (self._sp - self._ss[i]) / max(self.n, 1)
+
+  def predict(self, i: int, t: float, theta_now: float, t_end: float) -> tuple[float, float]:
+    """Candidate ``i``'s (position, velocity) at ``t_end``: integrated from the last wrist sample
+    to ``t`` with the angle going linearly to ``theta_now``, then held at ``theta_now``."""
+    mu = float(self.mus[i])
+    s, v = float(self._s[-1][i]), float(self._v[-1][i])
+    t0, th0 = self._t[-1], self._theta[-1]
+    if t > t0:
+      s, v = advance(s, v, 0.5 * (th0 + theta_now), t - t0, mu)
+    s, v = advance(s, v, theta_now, t_end - max(t, t0), mu)
+    return self.rest_mm(i) + s, v
