@@ -1020,7 +1020,8 @@ class Controller:
         if self._min_seq is not None and not protocol.seq_newer(msg.seq, self._min_seq):
           continue
         t_meas = msg.t_send + self._offset()
-        if self.slide is not None and body.faults == 0:
+        # The wrist's history, until it covers the last detection the fit takes.
+        if self.slide is not None and body.faults == 0 and self.slide.t_last <= self._slide_until:
           self.slide.add_tilt(t_meas, body.wrist_angle_rad)
         if self._fb is None or t_meas >= self._fb.t_meas:
           self._fb = _Feedback(

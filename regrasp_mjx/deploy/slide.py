@@ -15,7 +15,8 @@ the detections by least squares, and extrapolates with the wrist held at a given
 
 The fit has one parameter besides the rest position, so a few detections of a moving object
 pin it; an object seen only at rest bounds it from below (it has not broken away yet), and
-``fit`` then takes a prior ``mu`` (the last trial's) if the detections allow it. Left out: the
+``fit`` then takes a prior ``mu`` (given, or learnt from earlier trials) if the detections
+allow it. Left out: the
 palm's rotation (centrifugal ``omega^2 y``, well under 1 % of g sin(theta) at the policy's
 0.4 rad/s), an offset of the wrist's zero from level, and any difference between static and
 sliding friction. On the simulated robot the model fits every trial's detections within 0.1 mm
