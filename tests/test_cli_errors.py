@@ -89,6 +89,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     return deploy + argv
 
   sim = [sys.executable, "-m", "regrasp_mjx.deploy.simrobot", "--duration-s", "0.5"]
+  fit_slide = [sys.executable, "-m", "regrasp_mjx.deploy.slide"]
   teleop = [sys.executable, "-m", "regrasp_mjx.deploy.teleop"]
   glove = teleop + ["glove", "--robot", "127.0.0.1:9", "--duration-s", "0.5"]
   keyboard = teleop + ["keyboard", "--robot", "127.0.0.1:9", "--duration-s", "0.5"]
@@ -191,6 +192,10 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (deploy_with(robot="nocolon"), "--robot: expected HOST:PORT, got 'nocolon'"),
     (deploy_with(camera=f"udp:{nohost}:9"), f"--camera {nohost}:9: cannot resolve host"),
     (deploy_with(frobnicate="1"), "unrecognized arguments: --frobnicate"),
+    # python -m regrasp_mjx.deploy.slide
+    (fit_slide + ["/nonexistent.csv"], "/nonexistent.csv: cannot read it as a CSV log"),
+    (fit_slide + [__file__], "not a controller's --log CSV (no column"),
+    (fit_slide + ["--noise-mm", "0", __file__], "--noise-mm must be finite and > 0, got 0.0"),
     # python -m regrasp_mjx.deploy.simrobot
     (sim + ["--object", "anvil"], "unknown object 'anvil'"),
     (sim + ["--port", "99999"], "--port must be in [0, 65535], got 99999"),

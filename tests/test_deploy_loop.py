@@ -36,7 +36,7 @@ import pytest
 
 from regrasp_mjx import demos, expert
 from regrasp_mjx.config import EnvConfig
-from regrasp_mjx.deploy import link, protocol, run, simrobot, teleop
+from regrasp_mjx.deploy import link, protocol, run, simrobot, slide, teleop
 from regrasp_mjx.deploy import synthetic as S
 from regrasp_mjx.deploy.policy import load_policy
 from regrasp_mjx.sim import RegraspSim
@@ -618,7 +618,7 @@ def test_an_object_that_slid_off_after_the_grip_still_lengthens_the_lead(gentle_
   assert_only_valid_messages(tap.sent)
 
 
-def test_the_tilt_model_grips_at_the_goal_behind_a_slow_late_camera(tilt):
+def test_the_tilt_model_grips_at_the_goal_behind_a_slow_late_camera(tilt, tmp_path):
   # 15 fps and 100 ms: a frame is 0.1-0.17 s old, and the object covers the goal's 40 mm in
   # about 0.3 s from its breakaway. The tilt model follows it from the wrist's feedback; its
   # friction comes from the first trial's detections (no prior), and with slide_learn the
@@ -640,7 +640,7 @@ def test_the_tilt_model_grips_at_the_goal_behind_a_slow_late_camera(tilt):
   assert f"friction {first.slide_friction:.3f}" in first.line()
   # In real time, every tick of the second trial's approach (from the learnt prior on), the
   # model's position matched what the camera saw at that time, frames that came 0.1 s later.
-  rows = [r for r in rows if r["trial"] == 1]
+  all_rows, rows = rows, [r for r in rows if r["trial"] == 1]
   det = {(r["t_s"] - r["marker_age_s"], r["marker_mm"]) for r in rows if r["detected"]}
   t_det, p_det = (np.array(v) for v in zip(*sorted(det), strict=True))
   # (Before its first detection, and the first 0.1 s after it, the model may have no rest
@@ -651,6 +651,15 @@ def test_the_tilt_model_grips_at_the_goal_behind_a_slow_late_camera(tilt):
   ]
   assert len(errors) > 50 and max(errors) < 2.0, (len(errors), max(errors))
   assert_only_valid_messages(tap.sent)
+  # The same trials' log, written as --log writes it, refitted offline: the friction again.
+  log = run.CsvLog(tmp_path / "log.csv")
+  for r in all_rows:
+    log(r)
+  log.close()
+  fits = slide.fit_log(tmp_path / "log.csv")
+  assert [f["trial"] for f in fits] == [0, 1]
+  for f in fits:
+    assert f["friction"] == pytest.approx(0.3, abs=0.01) and f["rms_mm"] < 0.5, f
 
 
 @pytest.mark.parametrize("loss", [0.01, 0.1, 0.5])

@@ -5,6 +5,7 @@ Feedback comes every 20 ms (the robot's control tick) and detections every third
 as the deployment loop delivers them; nothing here depends on training.
 """
 
+import csv
 import math
 
 import numpy as np
@@ -139,3 +140,35 @@ def test_the_twins_real_contact_fits_its_friction(mu):
   assert model.identified() == pytest.approx(mu, abs=0.01)
   pos, _ = model.predict(model.fit(), t, sim.wrist_rad, t)
   assert pos == pytest.approx(ys[-1], abs=0.05 * (ys[-1] - y_last) + 0.3)
+
+
+def test_fit_log_reads_a_controllers_log_and_prints_the_friction(tmp_path, capsys):
+  # The ramp's trial as a controller's --log rows: feedback 4 ms old, frames 100 ms late; the
+  # second trial never slides before its grip, so it only bounds the friction.
+  path = tmp_path / "log.csv"
+  with open(path, "w", newline="") as f:
+    w = csv.DictWriter(f, slide.LOG_NEEDS)
+    w.writeheader()
+    for trial, mu in ((0, 0.3), (1, 0.6)):
+      for k in range(60):
+        t = 0.02 * k
+        seen = max(0.0, (t - 0.1) // (1 / 15) / 15)  # the newest frame that has arrived
+        w.writerow(
+          {
+            "trial": trial,
+            "t_s": t,
+            "phase": "approach" if t < 1.1 else "grip",
+            "wrist_rad": _ramp(t - 0.004),
+            "feedback_age_s": 0.004,
+            "marker_mm": _fine_slide(_ramp, mu, seen, dt=1e-4) if t >= 0.1 else "nan",
+            "marker_age_s": t - seen if t >= 0.1 else "inf",
+          }
+        )
+  fits = slide.fit_log(path)
+  assert fits[0]["friction"] == pytest.approx(0.3, abs=0.004) and fits[0]["rms_mm"] < 0.1
+  assert fits[0]["breakaway_rad"] == pytest.approx(math.atan(fits[0]["friction"]))
+  assert fits[1]["friction"] is None and 0.4 < fits[1]["lower_bound"] < 0.6
+  assert slide.main([str(path)]) == 0
+  out = capsys.readouterr().out
+  assert "1 of 2 trials pinned it" in out and "--slide-friction 0.30" in out
+  assert "trial 1: not seen moving before the grip" in out

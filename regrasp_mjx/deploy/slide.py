@@ -19,13 +19,18 @@ pin it; an object seen only at rest bounds it from below (it has not broken away
 allow it. Left out: the
 palm's rotation (centrifugal ``omega^2 y``, well under 1 % of g sin(theta) at the policy's
 0.4 rad/s), an offset of the wrist's zero from level, and any difference between static and
-sliding friction. On the simulated robot the model fits every trial's detections within 0.1 mm
-rms (docs/DEPLOY_LOOP.md).
+sliding friction. On the simulated robot the model fitted each of 20 trials' detections up to
+the grip within 0.02-0.07 mm rms (docs/DEPLOY_LOOP.md). ``fit_log`` and ``python -m
+regrasp_mjx.deploy.slide LOG.csv`` refit a controller's log, trial by trial.
 """
 
 from __future__ import annotations
 
+import csv
 import math
+import os
+import sys
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -228,3 +233,113 @@ class SlideModel:
       s, v = advance(s, v, 0.5 * (th0 + theta_now), t - t0, mu)
     s, v = advance(s, v, theta_now, t_end - max(t, t0), mu)
     return self.rest_mm(i) + s, v
+
+
+# ---------------------------------------------------------------------------------------------
+# A controller's log: the friction each trial's detections pin.
+
+LOG_NEEDS = ("trial", "t_s", "phase", "wrist_rad", "feedback_age_s", "marker_mm", "marker_age_s")
+
+
+def _float(row: dict, key: str) -> float:
+  try:
+    return float(row[key])
+  except (TypeError, ValueError):
+    return math.nan
+
+
+def fit_log(path: str | os.PathLike, noise_mm: float = 0.2) -> list[dict]:
+  """Per trial of a controller's ``--log`` CSV (any grip model): the slide fitted to the trial's
+  detections captured before its grip command, from the wrist angles its ticks logged.
+
+  Each dict: ``trial``, ``detections``, ``friction`` (None when the detections never showed the
+  object moving), ``breakaway_rad`` (atan of it), ``lower_bound`` (the least friction they
+  allow), ``rest_mm`` and ``rms_mm`` (the fit's). Raises ``ValueError`` naming the file when it
+  is not such a log."""
+  try:
+    with open(path, newline="") as f:
+      rows = list(csv.DictReader(f))
+  except (OSError, UnicodeDecodeError, csv.Error) as e:
+    raise ValueError(f"{path}: cannot read it as a CSV log: {e}") from None
+  if not rows:
+    raise ValueError(f"{path}: no rows (expected a controller's --log CSV)")
+  missing = [k for k in LOG_NEEDS if k not in rows[0]]
+  if missing:
+    raise ValueError(f"{path}: not a controller's --log CSV (no column {', '.join(missing)})")
+  trials: dict[str, list[dict]] = {}
+  for r in rows:
+    trials.setdefault(r["trial"], []).append(r)
+  out = []
+  for trial, rs in trials.items():
+    model = SlideModel(noise_mm)
+    t_grip = min((_float(r, "t_s") for r in rs if r["phase"] == "grip"), default=math.inf)
+    t_seen = -math.inf
+    for r in rs:
+      t = _float(r, "t_s")
+      model.add_tilt(t - _float(r, "feedback_age_s"), _float(r, "wrist_rad"))
+      td = t - _float(r, "marker_age_s")
+      if math.isfinite(td) and t_seen < td < t_grip:
+        t_seen = td
+        model.add_detection(td, _float(r, "marker_mm"))
+    mu = model.identified()
+    e = model.sse()
+    i = int(np.argmin(e)) if mu is not None else None
+    out.append(
+      {
+        "trial": int(trial) if trial.isdigit() else trial,
+        "detections": model.n,
+        "friction": mu,
+        "breakaway_rad": math.atan(mu) if mu is not None else None,
+        "lower_bound": model.lower_bound(),
+        "rest_mm": model.rest_mm(i) if i is not None else None,
+        "rms_mm": math.sqrt(max(float(e[i]), 0.0) / model.n) if i is not None else None,
+      }
+    )
+  return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  """``python -m regrasp_mjx.deploy.slide LOG.csv``: each trial's fitted friction, and their
+  median as the controller's ``--slide-friction``."""
+  from regrasp_mjx.cmdline import Parser  # usage errors as one line
+
+  p = Parser(
+    prog="python -m regrasp_mjx.deploy.slide",
+    description="The rail's friction, fitted per trial to a controller's --log CSV.",
+  )
+  p.add_argument("log", help="the controller's --log CSV")
+  p.add_argument("--noise-mm", type=float, default=0.2, help="the detections' noise, 1 sd")
+  args = p.parse_args(argv)
+  if not (math.isfinite(args.noise_mm) and args.noise_mm > 0):
+    print(f"error: --noise-mm must be finite and > 0, got {args.noise_mm}", file=sys.stderr)
+    return 2
+  try:
+    results = fit_log(args.log, args.noise_mm)
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  for r in results:
+    if r["friction"] is None:
+      print(
+        f"trial {r['trial']}: not seen moving before the grip ({r['detections']} detections); "
+        f"friction at least {r['lower_bound']:.3f}"
+      )
+    else:
+      print(
+        f"trial {r['trial']}: friction {r['friction']:.3f} (breakaway at "
+        f"{r['breakaway_rad']:.3f} rad), rest {r['rest_mm']:+.2f} mm, rms {r['rms_mm']:.2f} mm "
+        f"over {r['detections']} detections"
+      )
+  mus = [r["friction"] for r in results if r["friction"] is not None]
+  if mus:
+    print(
+      f"{len(mus)} of {len(results)} trials pinned it: median {np.median(mus):.3f} "
+      f"(range {min(mus):.3f}-{max(mus):.3f}); --slide-friction {np.median(mus):.3f}"
+    )
+  else:
+    print(f"none of {len(results)} trials showed the object moving before its grip")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
