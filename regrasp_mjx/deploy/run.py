@@ -579,8 +579,8 @@ class ControllerConfig:
   lead is the hand's time from the grip command to a clamped object (0.15 s for the simulated
   robot's fingers; 20/20 from 0.125 to 0.175 s at 30 fps / 30 ms); the ``velocity`` model,
   which leaves the acceleration out, needed 0.3 s there (docs/DEPLOY_LOOP.md). With the
-  ``tilt`` model too it is the hand's time (0.15 s: 30/30 at 15 fps / 100 ms), and 0 grips on
-  its position now. See also ``grip_lead_gain``."""
+  ``tilt`` model too it is the hand's time (0.15 s: 28-30 of 30 at 15 fps / 100 ms), and 0 grips
+  on its position now. See also ``grip_lead_gain``."""
   grip_model: str = "velocity"
   """How the predictive grip extrapolates: ``velocity`` (constant velocity, the difference of
   the last two detections), ``accel`` (constant acceleration: velocity and acceleration at
@@ -601,8 +601,8 @@ class ControllerConfig:
   """Carry the friction a trial's detections pinned into the next trial's prior (a trial that
   never showed the object moving can only raise it). Off by default: with a friction that
   varies from trial to trial, the last object's friction, when lower, made the model grip
-  objects that had not moved yet (6 of 30 at 15 fps / 100 ms, friction 0.2-0.4; 30 of 30 with
-  no prior; docs/DEPLOY_LOOP.md, "The tilt model")."""
+  objects that had not moved yet (3 of 30 at 15 fps / 100 ms, friction 0.2-0.4, 25/30 in all;
+  29/30 with no prior; docs/DEPLOY_LOOP.md, "The tilt model")."""
   slide_noise_mm: float = 0.2
   """The ``tilt`` model's detection noise, one standard deviation (its fit keeps the frictions
   within 9 noise variances of the best sum of squared residuals)."""
@@ -738,8 +738,8 @@ class TrialSummary:
   grip_speed_mm_s: float = math.nan
   """The object's speed along its travel at the grip, as the grip model extrapolated it."""
   slide_friction: float = math.nan
-  """The ``tilt`` model's friction at the trial's end: fitted to the detections up to the
-  grip's (NaN: another model, or the object not seen to move)."""
+  """The ``tilt`` model's friction at the trial's end: fitted to the detections up to half a
+  lead after the grip command (NaN: another model, or the object not seen to move by then)."""
 
   def line(self) -> str:
     tg = f"grip at {self.time_to_grip_s:.2f} s" if self.gripped else "no grip"
