@@ -602,7 +602,10 @@ class ControllerConfig:
   never showed the object moving can only raise it). Off by default: with a friction that
   varies from trial to trial, the last object's friction, when lower, made the model grip
   objects that had not moved yet (3 of 30 at 15 fps / 100 ms, friction 0.2-0.4, 25/30 in all;
-  29/30 with no prior; docs/DEPLOY_LOOP.md, "The tilt model")."""
+  29/30 with no prior; docs/DEPLOY_LOOP.md, "The tilt model"). For one object turn it on:
+  without a prior the model waits for a frame that shows the slide, and with a slower camera
+  that frame comes too late (15 fps / 100 ms with blur and a rolling shutter: 17/30 without,
+  30/30 with)."""
   slide_noise_mm: float = 0.2
   """The ``tilt`` model's detection noise, one standard deviation (its fit keeps the frictions
   within 9 noise variances of the best sum of squared residuals)."""
