@@ -55,7 +55,7 @@ import time
 import numpy as np
 
 from regrasp_mjx import cmdline
-from regrasp_mjx.deploy.run import GRIP_MODELS, ControllerConfig
+from regrasp_mjx.deploy.run import GRIP_MODELS, ControllerConfig, add_slide_args
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
@@ -315,23 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     help="learn the lead from trial to trial, starting from each --grip-lead-s (the "
     "controller's --grip-lead-gain; 0: fixed leads)",
   )
-  p.add_argument(
-    "--slide-friction",
-    type=float,
-    default=ControllerConfig.slide_friction,
-    help="the tilt model's prior friction (the controller's --slide-friction; default none)",
-  )
-  p.add_argument(
-    "--slide-noise-mm",
-    type=float,
-    default=ControllerConfig.slide_noise_mm,
-    help="the tilt model's detection noise (the controller's --slide-noise-mm)",
-  )
-  p.add_argument(
-    "--slide-learn",
-    action="store_true",
-    help="carry each trial's fitted friction into the next prior (the controller's flag)",
-  )
+  add_slide_args(p, ControllerConfig())  # the controller's flags, passed on to it
   p.add_argument("--kp", type=float, default=0.1)
   p.add_argument("--ki", type=float, default=2.0, help="integral gain (grip and return), 1/s")
   p.add_argument(

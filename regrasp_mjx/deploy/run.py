@@ -1192,14 +1192,15 @@ class Controller:
       elif phase == Phase.APPROACH:
         if fresh and start_rad is not None:
           if cfg.grip_model == "tilt":
-            # The model is continuous and its error small (about 1 mm), so it aims at the goal
-            # itself, not the window's near edge: the prediction half a tick on (the grip
+            # The model is continuous and its error small (within 2 mm in the loop test), so
+            # it aims at the goal itself, not the window's near edge: the prediction half a tick on (the grip
             # comes at the tick nearest the crossing) with the wrist held over the lead.
             if mu_fit is None:
               reached = False
             else:
-              t_end = now + lead + 0.5 * cfg.ctrl_dt_s
-              predicted, _ = self.slide.predict(mu_fit, now, angle_now, t_end)
+              ahead = lead + 0.5 * cfg.ctrl_dt_s  # on from the tick's own prediction
+              mu = float(self.slide.mus[mu_fit])
+              predicted = slide.advance(slide_mm, slide_v, angle_now, ahead, mu)[0]
               reached = direction * (predicted - goal_mm) >= 0.0
           elif lead > 0:
             # Reached or passed: a fast object's prediction can jump over the 20 mm window
@@ -1448,6 +1449,29 @@ def add_impairment_args(p: argparse.ArgumentParser) -> None:
   p.add_argument("--impair-seed", type=int, default=0, help="seed of the impairments")
 
 
+def add_slide_args(p: argparse.ArgumentParser, d: ControllerConfig) -> None:
+  """--slide-friction --slide-noise-mm --slide-learn (the tilt model's; defaults from ``d``)."""
+  p.add_argument(
+    "--slide-friction",
+    type=float,
+    default=d.slide_friction,
+    help="the tilt model's prior friction coefficient, used while the detections show the "
+    "object at rest (default: none, no grip before they show it moving)",
+  )
+  p.add_argument(
+    "--slide-noise-mm",
+    type=float,
+    default=d.slide_noise_mm,
+    help="the tilt model's detection noise, one standard deviation",
+  )
+  p.add_argument(
+    "--slide-learn",
+    action="store_true",
+    help="carry each trial's fitted friction into the next trial's prior (--slide-friction "
+    "the first's): the tilt model may then grip before the frames show the object moving",
+  )
+
+
 def build_parser() -> argparse.ArgumentParser:
   from regrasp_mjx.cmdline import Parser  # usage errors as one line
 
@@ -1490,25 +1514,7 @@ def build_parser() -> argparse.ArgumentParser:
     "slide from the wrist's measured angle, its friction fitted to the detections)",
   )
   p.add_argument("--fit-frames", type=int, default=d.fit_frames, help="the accel model's window")
-  p.add_argument(
-    "--slide-friction",
-    type=float,
-    default=d.slide_friction,
-    help="the tilt model's prior friction coefficient, used while the detections show the "
-    "object at rest (default: none, no grip before they show it moving)",
-  )
-  p.add_argument(
-    "--slide-noise-mm",
-    type=float,
-    default=d.slide_noise_mm,
-    help="the tilt model's detection noise, one standard deviation",
-  )
-  p.add_argument(
-    "--slide-learn",
-    action="store_true",
-    help="carry each trial's fitted friction into the next trial's prior (--slide-friction "
-    "the first's): the tilt model may then grip before the frames show the object moving",
-  )
+  add_slide_args(p, d)
   p.add_argument(
     "--grip-lead-gain",
     type=float,

@@ -179,10 +179,16 @@ class SlideModel:
     n = max(self.n, 1)
     return (self._spp - 2 * self._sps + self._sss) - (self._sp - self._ss) ** 2 / n
 
+  def _interval(self) -> tuple[int, np.ndarray]:
+    """The best candidate and the mask of those the detections allow (within 9 noise variances
+    of the best), from one evaluation of ``sse``."""
+    e = self.sse()
+    best = int(np.argmin(e))
+    return best, e <= e[best] + 9.0 * self.noise_mm**2
+
   def consistent(self) -> np.ndarray:
     """The candidates the detections allow: within 9 noise variances of the best."""
-    e = self.sse()
-    return e <= e.min() + 9.0 * self.noise_mm**2
+    return self._interval()[1]
 
   def fit(self, prior: float | None = None) -> int | None:
     """The index into ``mus`` to predict with, or None when the detections cannot say.
@@ -193,9 +199,9 @@ class SlideModel:
     the prior, and nothing says when it will)."""
     if self.n == 0:
       return None
-    ok = self.consistent()
+    best, ok = self._interval()
     if not ok[-1]:
-      return int(np.argmin(self.sse()))
+      return best
     if prior is None:
       return None
     i = int(np.argmin(np.abs(self.mus - prior)))
@@ -209,8 +215,8 @@ class SlideModel:
     """``mu`` if the detections pin it (the object was seen to move), else None."""
     if self.n == 0:
       return None
-    ok = self.consistent()
-    return None if ok[-1] else float(self.mus[np.argmin(self.sse())])
+    best, ok = self._interval()
+    return None if ok[-1] else float(self.mus[best])
 
   def lower_bound(self) -> float:
     """The smallest ``mu`` from which on every candidate fits (0 without detections): the
