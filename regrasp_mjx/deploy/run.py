@@ -1193,8 +1193,9 @@ class Controller:
         if fresh and start_rad is not None:
           if cfg.grip_model == "tilt":
             # The model is continuous and its error small (within 2 mm in the loop test), so
-            # it aims at the goal itself, not the window's near edge: the prediction half a tick on (the grip
-            # comes at the tick nearest the crossing) with the wrist held over the lead.
+            # it aims at the goal itself, not the window's near edge: the prediction half a
+            # tick on (the grip comes at the tick nearest the crossing), the wrist held over
+            # the lead.
             if mu_fit is None:
               reached = False
             else:
