@@ -143,8 +143,9 @@ def test_the_twins_real_contact_fits_its_friction(mu):
 
 
 def test_fit_log_reads_a_controllers_log_and_prints_the_friction(tmp_path, capsys):
-  # The ramp's trial as a controller's --log rows: feedback 4 ms old, frames 100 ms late; the
-  # second trial never slides before its grip, so it only bounds the friction.
+  # The ramp's trial as a controller's --log rows: feedback 4 ms old, frames 100 ms late, each
+  # frame's detection 0.05 mm off (1 sd); the second trial never slides before its grip, so it
+  # only bounds the friction.
   path = tmp_path / "log.csv"
   with open(path, "w", newline="") as f:
     w = csv.DictWriter(f, slide.LOG_NEEDS)
@@ -152,7 +153,9 @@ def test_fit_log_reads_a_controllers_log_and_prints_the_friction(tmp_path, capsy
     for trial, mu in ((0, 0.3), (1, 0.6)):
       for k in range(60):
         t = 0.02 * k
-        seen = max(0.0, (t - 0.1) // (1 / 15) / 15)  # the newest frame that has arrived
+        frame = max(0, int((t - 0.1) * 15 + 1e-9))  # the newest frame that has arrived
+        seen = frame / 15
+        noise = 0.05 * np.random.default_rng([trial, frame]).normal()
         w.writerow(
           {
             "trial": trial,
@@ -160,7 +163,7 @@ def test_fit_log_reads_a_controllers_log_and_prints_the_friction(tmp_path, capsy
             "phase": "approach" if t < 1.1 else "grip",
             "wrist_rad": _ramp(t - 0.004),
             "feedback_age_s": 0.004,
-            "marker_mm": _fine_slide(_ramp, mu, seen, dt=1e-4) if t >= 0.1 else "nan",
+            "marker_mm": _fine_slide(_ramp, mu, seen, dt=1e-4) + noise if t >= 0.1 else "nan",
             "marker_age_s": t - seen if t >= 0.1 else "inf",
           }
         )
@@ -172,3 +175,9 @@ def test_fit_log_reads_a_controllers_log_and_prints_the_friction(tmp_path, capsy
   out = capsys.readouterr().out
   assert "1 of 2 trials pinned it" in out and "--slide-friction 0.30" in out
   assert "trial 1: not seen moving before the grip" in out
+  # The noise, from the one trial's residuals (16 degrees of freedom): 0.05 mm, give or take.
+  noise = slide.pooled_noise_mm(fits)
+  assert fits[0]["detections"] == 18 and 0.03 < noise < 0.08
+  assert f"--slide-noise-mm {noise:.3f}\n" in out
+  assert slide.main([str(path), "--noise-mm", "0.01"]) == 0
+  assert "above the --noise-mm 0.01 assumed" in capsys.readouterr().out

@@ -579,7 +579,7 @@ class ControllerConfig:
   lead is the hand's time from the grip command to a clamped object (0.15 s for the simulated
   robot's fingers; 20/20 from 0.125 to 0.175 s at 30 fps / 30 ms); the ``velocity`` model,
   which leaves the acceleration out, needed 0.3 s there (docs/DEPLOY_LOOP.md). With the
-  ``tilt`` model too it is the hand's time (0.15 s: 28-30 of 30 at 15 fps / 100 ms), and 0 grips
+  ``tilt`` model too it is the hand's time (0.15 s: 30/30 at 15 fps / 100 ms), and 0 grips
   on its position now. See also ``grip_lead_gain``."""
   grip_model: str = "velocity"
   """How the predictive grip extrapolates: ``velocity`` (constant velocity, the difference of
@@ -601,14 +601,17 @@ class ControllerConfig:
   """Carry the friction a trial's detections pinned into the next trial's prior (a trial that
   never showed the object moving can only raise it). Off by default: with a friction that
   varies from trial to trial, the last object's friction, when lower, made the model grip
-  objects that had not moved yet (3 of 30 at 15 fps / 100 ms, friction 0.2-0.4, 25/30 in all;
-  29/30 with no prior; docs/DEPLOY_LOOP.md, "The tilt model"). For one object turn it on:
-  without a prior the model waits for a frame that shows the slide, and with a slower camera
-  that frame comes too late (15 fps / 100 ms with blur and a rolling shutter: 17/30 without,
-  30/30 with)."""
-  slide_noise_mm: float = 0.2
+  objects that had not moved yet (2 of 30 at 15 fps / 100 ms, friction 0.2-0.4, 28/30 in all;
+  30/30 with no prior; docs/DEPLOY_LOOP.md, "The detections' noise"). For one object turn it
+  on: without a prior the model waits for a frame that shows the slide, and with a slower
+  camera that frame comes too late (15 fps / 100 ms with blur and a rolling shutter: 16-17/30
+  without, 29/30 with, the miss its first trial)."""
+  slide_noise_mm: float = slide.NOISE_MM
   """The ``tilt`` model's detection noise, one standard deviation (its fit keeps the frictions
-  within 9 noise variances of the best sum of squared residuals)."""
+  within 9 noise variances of the best sum of squared residuals, so a frame must show the
+  object 3 of them from rest to count as moving). 0.1 mm suits the simulated robot's camera
+  (``slide.NOISE_MM``); ``python -m regrasp_mjx.deploy.slide LOG.csv`` estimates a camera's
+  from a run's log."""
   grip_lead_gain: float = 0.0
   """Learn the lead from trial to trial (``adapt_lead``; 0: a fixed lead). After a trial that
   gripped and did not stop (or stopped on the marker with it last seen past the goal: it slid

@@ -39,6 +39,14 @@ MU_GRID = np.round(np.arange(0.0, 1.2 + 1e-9, 0.002), 6)
 """The friction coefficients integrated at once: 0 to 1.2 (tan(0.88) = 1.21, the wrist's limit:
 an object that does not slide there never slides), in steps of 0.002 (about 2 mrad of breakaway
 angle near mu = 0.3)."""
+NOISE_MM = 0.1
+"""The detections' noise the fit assumes by default, one standard deviation: about the simulated
+robot's (its estimates 0.06-0.10 mm from the truth, median per run; the fits' residuals
+0.04-0.06 mm rms, pooled per run).
+At 0.2 mm a frame had to show the object 0.6 mm from rest to count as moving, and near goals
+were missed late (21-26 of 30 at 15 fps / 100 ms, against 30/30 at 0.1, 0.05 and 0.03 mm;
+docs/DEPLOY_LOOP.md, "The detections' noise"). A real camera's: ``python -m
+regrasp_mjx.deploy.slide LOG.csv`` estimates it from a run's log."""
 SUBSTEP_S = 0.005
 """The integration step between two feedback samples (at most; the wrist's angle is linear
 between samples)."""
@@ -92,7 +100,7 @@ class SlideModel:
   """
 
   def __init__(
-    self, noise_mm: float = 0.2, mus: np.ndarray = MU_GRID, substep_s: float = SUBSTEP_S
+    self, noise_mm: float = NOISE_MM, mus: np.ndarray = MU_GRID, substep_s: float = SUBSTEP_S
   ):
     if not (math.isfinite(noise_mm) and noise_mm > 0):
       raise ValueError(f"noise_mm must be finite and > 0, got {noise_mm}")
@@ -254,13 +262,14 @@ def _float(row: dict, key: str) -> float:
     return math.nan
 
 
-def fit_log(path: str | os.PathLike, noise_mm: float = 0.2) -> list[dict]:
+def fit_log(path: str | os.PathLike, noise_mm: float = NOISE_MM) -> list[dict]:
   """Per trial of a controller's ``--log`` CSV (any grip model): the slide fitted to the trial's
   detections captured before its grip command, from the wrist angles its ticks logged.
 
   Each dict: ``trial``, ``detections``, ``friction`` (None when the detections never showed the
   object moving), ``breakaway_rad`` (atan of it), ``lower_bound`` (the least friction they
-  allow), ``rest_mm`` and ``rms_mm`` (the fit's). Raises ``ValueError`` naming the file when it
+  allow), ``rest_mm`` and ``rms_mm`` (the fit's), ``sse_mm2`` (its sum of squared residuals;
+  None, like those two, when the friction is). Raises ``ValueError`` naming the file when it
   is not such a log."""
   try:
     with open(path, newline="") as f:
@@ -290,6 +299,7 @@ def fit_log(path: str | os.PathLike, noise_mm: float = 0.2) -> list[dict]:
     mu = model.identified()
     e = model.sse()
     i = int(np.argmin(e)) if mu is not None else None
+    sse = max(float(e[i]), 0.0) if i is not None else None
     out.append(
       {
         "trial": int(trial) if trial.isdigit() else trial,
@@ -298,15 +308,26 @@ def fit_log(path: str | os.PathLike, noise_mm: float = 0.2) -> list[dict]:
         "breakaway_rad": math.atan(mu) if mu is not None else None,
         "lower_bound": model.lower_bound(),
         "rest_mm": model.rest_mm(i) if i is not None else None,
-        "rms_mm": math.sqrt(max(float(e[i]), 0.0) / model.n) if i is not None else None,
+        "rms_mm": math.sqrt(sse / model.n) if sse is not None else None,
+        "sse_mm2": sse,
       }
     )
   return out
 
 
+def pooled_noise_mm(fits: Sequence[dict]) -> float | None:
+  """The detections' noise, one standard deviation, from ``fit_log``'s trials that pinned the
+  friction: their residuals pooled, two parameters (friction, rest) fitted per trial. None
+  when no trial left a degree of freedom."""
+  sse = sum(f["sse_mm2"] for f in fits if f["friction"] is not None)
+  dof = sum(f["detections"] - 2 for f in fits if f["friction"] is not None)
+  return math.sqrt(sse / dof) if dof > 0 else None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-  """``python -m regrasp_mjx.deploy.slide LOG.csv``: each trial's fitted friction, and their
-  median as the controller's ``--slide-friction``."""
+  """``python -m regrasp_mjx.deploy.slide LOG.csv``: each trial's fitted friction, their
+  median as the controller's ``--slide-friction``, and the detections' noise as its
+  ``--slide-noise-mm``."""
   from regrasp_mjx.cmdline import Parser  # usage errors as one line
 
   p = Parser(
@@ -314,7 +335,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     description="The rail's friction, fitted per trial to a controller's --log CSV.",
   )
   p.add_argument("log", help="the controller's --log CSV")
-  p.add_argument("--noise-mm", type=float, default=0.2, help="the detections' noise, 1 sd")
+  p.add_argument(
+    "--noise-mm",
+    type=float,
+    default=NOISE_MM,
+    help="the detections' noise the fit assumes, 1 sd (the controller's --slide-noise-mm)",
+  )
   args = p.parse_args(argv)
   if not (math.isfinite(args.noise_mm) and args.noise_mm > 0):
     print(f"error: --noise-mm must be finite and > 0, got {args.noise_mm}", file=sys.stderr)
@@ -342,6 +368,18 @@ def main(argv: Sequence[str] | None = None) -> int:
       f"{len(mus)} of {len(results)} trials pinned it: median {np.median(mus):.3f} "
       f"(range {min(mus):.3f}-{max(mus):.3f}); --slide-friction {np.median(mus):.3f}"
     )
+    noise = pooled_noise_mm(results)
+    if noise is not None:
+      # Above the noise assumed, the fit's interval was too narrow for these detections.
+      print(
+        f"detections' noise about the fits: {noise:.3f} mm rms (pooled); --slide-noise-mm "
+        f"{max(noise, 0.001):.3f}"
+        + (
+          f" (above the --noise-mm {args.noise_mm:g} assumed: refit with it)"
+          if noise > args.noise_mm
+          else ""
+        )
+      )
   else:
     print(f"none of {len(results)} trials showed the object moving before its grip")
   return 0
