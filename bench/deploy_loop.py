@@ -107,6 +107,8 @@ def run_cell(
   ]
   if args.grip_latency_s:
     robot_cmd.append(f"--grip-latency-s={args.grip_latency_s}")
+  if args.static_friction_ratio != 1.0:
+    robot_cmd.append(f"--static-friction-ratio={args.static_friction_ratio}")
   if args.friction:
     robot_cmd.append(f"--friction={args.friction}")
   if args.mass_g:
@@ -145,6 +147,8 @@ def run_cell(
       f"--grip-lead-gain={args.grip_lead_gain}",
       f"--fit-frames={args.fit_frames}",
       f"--slide-noise-mm={args.slide_noise_mm}",
+      f"--slide-ratio-max={args.slide_ratio_max}",
+      f"--slide-ratio={args.slide_ratio}",
       f"--readout-s={readout_s}",
       f"--realtime-factor={k}",
       "--reset-after-stop",
@@ -187,9 +191,12 @@ def run_cell(
     "fit_frames": args.fit_frames,
     "slide_friction": args.slide_friction,
     "slide_noise_mm": args.slide_noise_mm,
+    "slide_ratio_max": args.slide_ratio_max,
+    "slide_ratio": args.slide_ratio,
     "slide_learn": args.slide_learn,
     "grip_lead_gain": args.grip_lead_gain,
     "robot_grip_latency_s": args.grip_latency_s,
+    "robot_static_friction_ratio": args.static_friction_ratio,
     "hold_s": hold_s,
     "trials": trials,
     "wall_s": wall,
@@ -238,6 +245,7 @@ def stats(summaries: list[dict], truth: list[dict], rows: list[dict]) -> dict:
     ],
     "trial_true_offset_mm": [_offset(t) for t in truth[:n]],
     "trial_slide_friction": [s.get("slide_friction", float("nan")) for s in summaries],
+    "trial_slide_ratio": [s.get("slide_ratio", float("nan")) for s in summaries],
     "true_final_error_mm_median": float(np.median(err)),
     "true_overshoot_mm_mean": float(over.mean()),
     "time_to_grip_s_mean": float(np.mean(tg)) if tg else float("nan"),
@@ -331,6 +339,13 @@ def main(argv: list[str] | None = None) -> int:
     help="the simulated robot's delay from a grip command to its fingers starting to close "
     "(simrobot's --grip-latency-s)",
   )
+  p.add_argument(
+    "--static-friction-ratio",
+    type=float,
+    default=1.0,
+    help="the simulated object's static over sliding friction (simrobot's "
+    "--static-friction-ratio; default 1)",
+  )
   p.add_argument("--friction", help="LO,HI per-trial friction (default nominal)")
   p.add_argument("--mass-g", help="LO,HI per-trial mass (default nominal)")
   p.add_argument("--seed", type=int, default=0)
@@ -391,6 +406,8 @@ def main(argv: list[str] | None = None) -> int:
       )
       if args.grip_model == "tilt":  # the fitted friction, trial by trial
         print("  friction " + " ".join(f"{v:.3f}" for v in c["trial_slide_friction"]), flush=True)
+        if args.slide_ratio_max > 1:
+          print("  ratio " + " ".join(f"{v:.2f}" for v in c["trial_slide_ratio"]), flush=True)
       if args.grip_lead_gain > 0:  # the learnt lead, and the truth, trial by trial
         print(
           "  leads "

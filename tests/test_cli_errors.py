@@ -187,6 +187,14 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
       deploy_with(slide_noise_mm="0"),
       "--slide-noise-mm: slide_noise_mm must be finite and > 0, got 0.0",
     ),
+    (
+      deploy_with(slide_ratio_max="0.5"),
+      "--slide-ratio-max: slide_ratio_max must be a finite number in [1, 3], got 0.5",
+    ),
+    (
+      deploy_with(slide_ratio="1.5"),
+      "--slide-ratio: slide_ratio must be a finite number in [1, slide_ratio_max 1], got 1.5",
+    ),
     (deploy_with(i_limit="-1"), "--i-limit: i_limit_rad must be finite and >= 0, got -1.0"),
     (deploy_with(robot=nohost + ":5"), f"--robot {nohost}:5: cannot resolve host '{nohost}'"),
     (deploy_with(robot="nocolon"), "--robot: expected HOST:PORT, got 'nocolon'"),
@@ -196,6 +204,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (fit_slide + ["/nonexistent.csv"], "/nonexistent.csv: cannot read it as a CSV log"),
     (fit_slide + [__file__], "not a controller's --log CSV (no column"),
     (fit_slide + ["--noise-mm", "0", __file__], "--noise-mm must be finite and > 0, got 0.0"),
+    (fit_slide + ["--ratio-max", "5", __file__], "--ratio-max must be in [1, 3], got 5.0"),
     # python -m regrasp_mjx.deploy.simrobot
     (sim + ["--object", "anvil"], "unknown object 'anvil'"),
     (sim + ["--port", "99999"], "--port must be in [0, 65535], got 99999"),
@@ -208,6 +217,10 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (sim + ["--friction", "nan"], "--friction nan: friction_range must satisfy"),
     (sim + ["--mass-g", "-5"], "--mass-g -5: mass_range_g must satisfy 0 < lo <= hi <= 5000 g"),
     (sim + ["--grip-latency-s", "-1"], "--grip-latency-s -1.0: grip_latency_s must be a finite"),
+    (
+      sim + ["--static-friction-ratio", "0.5"],
+      "--static-friction-ratio must be in [1, 3] (static over sliding), got 0.5",
+    ),
     (sim + ["--noise-sigma", "nan"], "--noise-sigma must be a finite number >= 0, got nan"),
     (sim + ["--camera-fps", "inf"], "--camera-fps must be a finite number > 0, got inf"),
     (sim + ["--exposure-ms", "nan"], "--exposure-ms must be a finite number >= 0, got nan"),

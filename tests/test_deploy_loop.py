@@ -223,6 +223,47 @@ def test_an_exposure_samples_the_slide_over_its_shutter_time():
     simrobot.SimRobotConfig(exposure_s=0.04)
 
 
+def _tilt_to(robot, theta: float, seconds: float) -> np.ndarray:
+  """Ramps the wrist's servo target to ``theta`` at 0.5 rad/s (a jump would jolt the object
+  loose), holds it, and steps ``seconds`` in all: times, object positions (mm) and wrist
+  angles, every substep."""
+  sim = robot.sim
+  t0, start, trace = robot._t_phys, float(sim.d.ctrl[sim.ids.wrist_act]), []
+  for i in range(1, round(seconds / 0.004) + 1):
+    step = math.copysign(min(abs(theta - start), 0.5 * 0.004 * i), theta - start)
+    sim.d.ctrl[sim.ids.wrist_act] = start + step
+    robot._advance_to(t0 + i * 0.004)
+    trace.append((robot._t_phys, sim.object_mm, sim.wrist_rad))
+  return np.array(trace).T
+
+
+def test_static_friction_holds_the_object_until_breakaway_then_the_sliding_one_drives_it():
+  # Static friction 1.25 x the sliding 0.3: the object sticks at tan(theta) 0.34, where one
+  # coefficient of 0.3 lets it slide; past 0.375 it breaks away and accelerates as the sliding
+  # friction says, g (sin - 0.3 cos), not as the static one would.
+  g = 9810.0
+  for ratio, slides in ((1.0, True), (1.25, False)):
+    cfg = simrobot.SimRobotConfig(static_friction_ratio=ratio)
+    with contextlib.closing(simrobot.SimRobot(cfg, camera_bind=None)) as robot:
+      _, ys, _ = _tilt_to(robot, math.atan(0.34), 1.0)
+      assert (abs(ys[-1] - ys[0]) > 5.0) == slides, (ratio, ys[-1] - ys[0])
+      if ratio == 1.0:
+        continue
+      assert robot.sim.m.geom_friction[robot.sim.ids.object_geoms[0], 0] == pytest.approx(0.375)
+      ts, ys, ws = _tilt_to(robot, math.atan(0.42), 0.6)
+      moving = np.flatnonzero(abs(ys - ys[0]) > 0.5)
+      assert moving.size and robot.sim.m.geom_friction[robot.sim.ids.object_geoms[0], 0] == 0.3
+      k = moving[0]
+      acc = np.polyfit(ts[k:] - ts[k], ys[k:], 2)[0] * 2
+      theta = float(np.mean(ws[k:]))
+      expect = -g * (math.sin(theta) - 0.3 * math.cos(theta))
+      assert acc == pytest.approx(expect, rel=0.1), (acc, expect)
+  with pytest.raises(
+    ValueError, match=r"static_friction_ratio must be a finite number in \[1, 3\], got 0.9"
+  ):
+    simrobot.SimRobotConfig(static_friction_ratio=0.9)
+
+
 def test_a_rolling_shutter_sees_the_marker_at_its_row_and_the_controller_times_it_there():
   # 30 ms from the top row to the bottom one: the robot renders instants over the readout and
   # weighs them per row, stamps the frame at the middle row, and the controller's

@@ -18,16 +18,17 @@ from regrasp_mjx.sim import RegraspSim
 G = slide.G_MM_S2
 
 
-def _fine_slide(theta_fn, mu, t_end, dt=1e-5):
+def _fine_slide(theta_fn, mu, t_end, dt=1e-5, mu_slide=None):
   """The object's position (mm) on ``theta_fn``'s wrist at ``t_end``: Euler at 10 us, written
-  apart from the model (at rest while |tan| <= mu, then sliding; one direction)."""
+  apart from the model (at rest while |tan| <= mu, then sliding against ``mu_slide``, or
+  ``mu``; one direction)."""
   y = v = 0.0
   for k in range(int(round(t_end / dt))):
     th = theta_fn((k + 0.5) * dt)
     drive = -G * math.sin(th)
-    fric = mu * G * math.cos(th)
-    if v == 0.0 and abs(drive) <= fric:
+    if v == 0.0 and abs(drive) <= mu * G * math.cos(th):
       continue
+    fric = (mu if mu_slide is None else mu_slide) * G * math.cos(th)
     d = math.copysign(1.0, v if v != 0.0 else drive)
     v_new = v + (drive - d * fric) * dt
     if v != 0.0 and v_new * v < 0:
@@ -41,14 +42,15 @@ def _ramp(t):
   return -0.4 * t  # the policy's tilt rate, towards +y slides
 
 
-def _feed(model, t_end, mu, every=3, noise=0.0, seed=0, upto=math.inf):
+def _feed(model, t_end, mu, every=3, noise=0.0, seed=0, upto=math.inf, mu_slide=None):
   """Ramp feedback every 20 ms to ``t_end``; a detection every ``every`` ticks until ``upto``."""
   rng = np.random.default_rng(seed)
   for k in range(int(round(t_end / 0.02)) + 1):
     t = 0.02 * k
     model.add_tilt(t, _ramp(t))
     if k % every == 0 and t <= upto:
-      model.add_detection(t, _fine_slide(_ramp, mu, t, dt=1e-4) + noise * rng.normal())
+      y = _fine_slide(_ramp, mu, t, dt=1e-4, mu_slide=mu_slide)
+      model.add_detection(t, y + noise * rng.normal())
 
 
 def test_advance_matches_the_closed_forms():
@@ -62,6 +64,19 @@ def test_advance_matches_the_closed_forms():
   assert slide.advance(5.0, 0.0, 0.2, 1.0, 0.3) == (5.0, 0.0)
   s, v = slide.advance(0.0, 50.0, 0.2, 1.0, 0.3)
   assert v == 0.0 and 0 < s < 50.0**2 / (2 * 0.3 * G * math.cos(0.2))
+  # Static 0.375, sliding 0.3: at tan 0.34 a rest stays, a slide goes on accelerating; past
+  # 0.375 a rest breaks away against the sliding friction.
+  th = math.atan(0.34)
+  assert slide.advance(0.0, 0.0, th, 1.0, 0.375, 0.3) == (0.0, 0.0)
+  a = G * (math.sin(th) - 0.3 * math.cos(th))
+  assert slide.advance(0.0, -10.0, th, 0.1, 0.375, 0.3) == pytest.approx(
+    (-1.0 - 0.5 * a * 0.01, -10.0 - a * 0.1)
+  )
+  a = G * (math.sin(0.4) - 0.3 * math.cos(0.4))
+  assert slide.advance(0.0, 0.0, 0.4, 0.1, 0.375, 0.3) == pytest.approx((-0.5 * a * 0.01, -a * 0.1))
+  np.testing.assert_allclose(slide.ratio_grid(1.2), [1.0, 1.05, 1.1, 1.15, 1.2])
+  with pytest.raises(ValueError, match="max_ratio must be in"):
+    slide.ratio_grid(0.5)
 
 
 def test_the_fit_finds_the_friction_and_predicts_the_object_now():
@@ -79,6 +94,36 @@ def test_the_fit_finds_the_friction_and_predicts_the_object_now():
   # Held at 1.0 s's angle for 0.15 s: against the same hold integrated apart.
   held = _fine_slide(lambda t: _ramp(min(t, 1.0)), mu, 1.15)
   assert model.predict(i, 1.0, _ramp(1.0), 1.15)[0] == pytest.approx(held, abs=0.5)
+
+
+def test_static_above_sliding_friction_is_fitted_and_one_friction_cannot_fit_it():
+  # Static 0.375, sliding 0.3 (ratio 1.25): the object breaks away at atan(0.375) / 0.4 =
+  # 0.90 s and jumps ahead. With ratios up to 1.5 the fit finds both, and 0.1 s past the last
+  # detection its prediction was 1.9 mm behind over the 22.6 mm travelled since (seeds 0-3);
+  # one friction settled between the two (0.338) and fell 7.1 mm behind.
+  truth = _fine_slide(_ramp, 0.375, 1.15, mu_slide=0.3)
+  travel = truth - _fine_slide(_ramp, 0.375, 1.05, mu_slide=0.3)
+  two = slide.SlideModel(noise_mm=0.05, ratios=slide.ratio_grid(1.5))
+  _feed(two, 1.15, 0.375, noise=0.05, upto=1.05, mu_slide=0.3)
+  i = two.identified_index()
+  assert two.mus[i] == pytest.approx(0.375, abs=0.006)
+  assert two.mus_slide[i] == pytest.approx(0.3, abs=0.012) and two.ratio[i] > 1.1
+  pos = two.predict(two.fit(), 1.15, _ramp(1.15), 1.15)[0]
+  assert pos == pytest.approx(truth, abs=0.1 * travel + 0.3)
+  one = slide.SlideModel(noise_mm=0.05)
+  _feed(one, 1.15, 0.375, noise=0.05, upto=1.05, mu_slide=0.3)
+  assert 0.3 < one.identified() < 0.375
+  assert one.predict(one.fit(), 1.15, _ramp(1.15), 1.15)[0] < truth - 0.25 * travel  # behind
+  # A prior with its ratio, before any detection shows the slide.
+  blind = slide.SlideModel(noise_mm=0.05, ratios=slide.ratio_grid(1.5))
+  _feed(blind, 1.0, 0.375, upto=0.85, mu_slide=0.3)
+  assert blind.identified() is None
+  i = blind.fit(prior=0.375, prior_ratio=1.25)
+  assert (blind.mus[i], blind.ratio[i]) == (pytest.approx(0.375, abs=0.002), 1.25)
+  pos, _ = blind.predict(i, 1.0, _ramp(1.0), 1.0)
+  assert pos == pytest.approx(_fine_slide(_ramp, 0.375, 1.0, mu_slide=0.3), abs=0.3)
+  with pytest.raises(ValueError, match="ratios must be static over sliding"):
+    slide.SlideModel(ratios=[0.8])
 
 
 def test_an_object_seen_only_at_rest_takes_the_prior_it_allows():
@@ -181,3 +226,8 @@ def test_fit_log_reads_a_controllers_log_and_prints_the_friction(tmp_path, capsy
   assert f"--slide-noise-mm {noise:.3f}\n" in out
   assert slide.main([str(path), "--noise-mm", "0.01"]) == 0
   assert "above the --noise-mm 0.01 assumed" in capsys.readouterr().out
+  # One friction by default; with --ratio-max the static one and the sliding one apart.
+  assert fits[0]["ratio"] == 1.0 and fits[0]["sliding"] == fits[0]["friction"]
+  assert slide.main([str(path), "--ratio-max", "1.5"]) == 0
+  out = capsys.readouterr().out
+  assert "trial 0: friction 0.3" in out and ", sliding 0." in out and "--slide-ratio 1." in out

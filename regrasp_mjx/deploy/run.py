@@ -606,6 +606,16 @@ class ControllerConfig:
   on: without a prior the model waits for a frame that shows the slide, and with a slower
   camera that frame comes too late (15 fps / 100 ms with blur and a rolling shutter: 16-17/30
   without, 29/30 with, the miss its first trial)."""
+  slide_ratio_max: float = 1.0
+  """The ``tilt`` model's largest static-over-sliding friction ratio, fitted per trial with
+  the friction (``slide.ratio_grid``: 1 to this in steps of 0.05). 1 (the default): one
+  friction for both, as MuJoCo's contact. An object that sticks above its sliding friction
+  breaks away late and then jumps ahead; one friction cannot fit both, and the grip came late
+  (static 1.25 x the sliding 0.3 on the simulated robot, ``simrobot --static-friction-ratio``:
+  0/30 at 15 fps / 100 ms; docs/DEPLOY_LOOP.md, "Static above sliding friction")."""
+  slide_ratio: float = 1.0
+  """The prior's static over sliding friction (with ``slide_friction``, the static one); at most
+  ``slide_ratio_max``."""
   slide_noise_mm: float = slide.NOISE_MM
   """The ``tilt`` model's detection noise, one standard deviation (its fit keeps the frictions
   within 9 noise variances of the best sum of squared residuals, so a frame must show the
@@ -682,6 +692,13 @@ class ControllerConfig:
       raise ValueError(
         f"grip_model must be one of {', '.join(GRIP_MODELS)}, got {self.grip_model!r}"
       )
+    r = self.slide_ratio_max
+    if not (math.isfinite(r) and 1.0 <= r <= 3.0):
+      raise ValueError(f"slide_ratio_max must be a finite number in [1, 3], got {r}")
+    if not (math.isfinite(self.slide_ratio) and 1.0 <= self.slide_ratio <= r):
+      raise ValueError(
+        f"slide_ratio must be a finite number in [1, slide_ratio_max {r:g}], got {self.slide_ratio}"
+      )
     mu = self.slide_friction
     if mu is not None and not (math.isfinite(mu) and 0 <= mu <= slide.MU_GRID[-1]):
       raise ValueError(f"slide_friction must be in [0, {slide.MU_GRID[-1]:g}] or None, got {mu}")
@@ -744,8 +761,11 @@ class TrialSummary:
   grip_speed_mm_s: float = math.nan
   """The object's speed along its travel at the grip, as the grip model extrapolated it."""
   slide_friction: float = math.nan
-  """The ``tilt`` model's friction at the trial's end: fitted to the detections up to half a
-  lead after the grip command (NaN: another model, or the object not seen to move by then)."""
+  """The ``tilt`` model's (static) friction at the trial's end: fitted to the detections up to
+  half a lead after the grip command (NaN: another model, or the object not seen to move by
+  then)."""
+  slide_ratio: float = math.nan
+  """Its static over its sliding friction (1 unless ``slide_ratio_max`` > 1; NaN as above)."""
 
   def line(self) -> str:
     tg = f"grip at {self.time_to_grip_s:.2f} s" if self.gripped else "no grip"
@@ -758,6 +778,11 @@ class TrialSummary:
       f"{'returned' if self.returned else 'not returned'} (wrist {self.final_wrist_rad:+.3f} rad)"
       + (f", lead {self.grip_lead_s:.3f} s" if self.grip_lead_s > 0 else "")
       + (f", friction {self.slide_friction:.3f}" if math.isfinite(self.slide_friction) else "")
+      + (
+        f" (static over sliding {self.slide_ratio:.2f})"
+        if math.isfinite(self.slide_ratio) and self.slide_ratio != 1.0
+        else ""
+      )
     )
 
 
@@ -966,7 +991,14 @@ class Controller:
     self.slide_friction = cfg.slide_friction
     """The ``tilt`` model's prior for the next trial: ``cfg.slide_friction``, then learnt with
     ``cfg.slide_learn``."""
-    self.slide = slide.SlideModel(cfg.slide_noise_mm) if cfg.grip_model == "tilt" else None
+    self.slide_ratio = cfg.slide_ratio
+    """The prior's static over sliding friction: ``cfg.slide_ratio``, then learnt with
+    ``slide_friction``."""
+    self.slide = (
+      slide.SlideModel(cfg.slide_noise_mm, ratios=slide.ratio_grid(cfg.slide_ratio_max))
+      if cfg.grip_model == "tilt"
+      else None
+    )
     self._slide_until = math.inf  # detections captured after this are not fitted (the grip's)
     self.clock = clock or ScaledClock(1.0)
     self.log = log
@@ -1183,7 +1215,7 @@ class Controller:
 
       slide_mm = slide_v = math.nan
       if self.slide is not None and fb is not None and phase == Phase.APPROACH:
-        mu_fit = self.slide.fit(self.slide_friction)
+        mu_fit = self.slide.fit(self.slide_friction, self.slide_ratio)
         angle_now = angle + fb.vel_rad_s * (now - fb.t_meas)  # the wrist since its feedback
         if mu_fit is not None:
           slide_mm, slide_v = self.slide.predict(mu_fit, now, angle_now, now)
@@ -1203,8 +1235,8 @@ class Controller:
               reached = False
             else:
               ahead = lead + 0.5 * cfg.ctrl_dt_s  # on from the tick's own prediction
-              mu = float(self.slide.mus[mu_fit])
-              predicted = slide.advance(slide_mm, slide_v, angle_now, ahead, mu)[0]
+              mu, mu_slide = float(self.slide.mus[mu_fit]), float(self.slide.mus_slide[mu_fit])
+              predicted = slide.advance(slide_mm, slide_v, angle_now, ahead, mu, mu_slide)[0]
               reached = direction * (predicted - goal_mm) >= 0.0
           elif lead > 0:
             # Reached or passed: a fast object's prediction can jump over the 20 mm window
@@ -1325,12 +1357,14 @@ class Controller:
     slid_off = stopped and stop_reason == "marker" and offset > 0
     if gripped and (not stopped or slid_off):
       self.grip_lead_s = adapt_lead(lead, offset, v_grip, cfg.grip_lead_gain)
-    mu = self.slide.identified() if self.slide is not None else None
+    i_mu = self.slide.identified_index() if self.slide is not None else None
+    mu = None if i_mu is None else float(self.slide.mus[i_mu])
+    ratio = math.nan if i_mu is None else float(self.slide.ratio[i_mu])
     if self.slide is not None and cfg.slide_learn:
       # What the detections up to the grip said: the friction, or (seen only at rest) a lower
       # bound, which raises a prior the object stuck beyond.
       if mu is not None:
-        self.slide_friction = mu
+        self.slide_friction, self.slide_ratio = mu, ratio
       elif self.slide_friction is not None and self.slide.n:
         self.slide_friction = max(self.slide_friction, self.slide.lower_bound())
     return TrialSummary(
@@ -1356,6 +1390,7 @@ class Controller:
       final_offset_mm=offset,
       grip_speed_mm_s=v_grip,
       slide_friction=math.nan if mu is None else mu,
+      slide_ratio=ratio,
     )
 
 
@@ -1395,7 +1430,8 @@ SEED_STRIDE = 100003
 CONTROLLER_FLAGS = {
   **{f: f for f in ("kp", "kd", "ki", "hold_s", "stop_s", "grip_lead_s", "grip_model")},
   **{f: f for f in ("fit_frames", "grip_s", "approach_timeout_s", "return_timeout_s")},
-  **{f: f for f in ("slide_friction", "slide_noise_mm", "slide_learn")},
+  **{f: f for f in ("slide_friction", "slide_noise_mm", "slide_learn", "slide_ratio_max")},
+  "slide_ratio": "slide_ratio",
   "grip_lead_gain": "grip_lead_gain",
   "readout_s": "readout_s",
   "return_tol_rad": "return_tol_rad",
@@ -1454,7 +1490,8 @@ def add_impairment_args(p: argparse.ArgumentParser) -> None:
 
 
 def add_slide_args(p: argparse.ArgumentParser, d: ControllerConfig) -> None:
-  """--slide-friction --slide-noise-mm --slide-learn (the tilt model's; defaults from ``d``)."""
+  """--slide-friction --slide-ratio --slide-noise-mm --slide-ratio-max --slide-learn (the tilt
+  model's; defaults from ``d``)."""
   p.add_argument(
     "--slide-friction",
     type=float,
@@ -1467,6 +1504,20 @@ def add_slide_args(p: argparse.ArgumentParser, d: ControllerConfig) -> None:
     type=float,
     default=d.slide_noise_mm,
     help="the tilt model's detection noise, one standard deviation",
+  )
+  p.add_argument(
+    "--slide-ratio",
+    type=float,
+    default=d.slide_ratio,
+    help="the prior's static over sliding friction (with --slide-friction, the static one; "
+    "at most --slide-ratio-max)",
+  )
+  p.add_argument(
+    "--slide-ratio-max",
+    type=float,
+    default=d.slide_ratio_max,
+    help="the tilt model's largest static-over-sliding friction ratio, fitted per trial "
+    "(1-3; default 1: one friction)",
   )
   p.add_argument(
     "--slide-learn",
@@ -1654,6 +1705,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       + (f"; learnt lead {ctrl.grip_lead_s:.3f} s" if cfg.grip_lead_gain > 0 else "")
       + (
         f"; learnt friction {ctrl.slide_friction:.3f}"
+        + (f" (ratio {ctrl.slide_ratio:.2f})" if cfg.slide_ratio_max > 1 else "")
         if ctrl.slide_friction is not None and cfg.slide_learn and cfg.grip_model == "tilt"
         else ""
       ),

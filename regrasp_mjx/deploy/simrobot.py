@@ -84,6 +84,12 @@ class SimRobotConfig:
   """Object mass drawn per trial; None: nominal."""
   grip_latency_s: float = 0.0
   """Delay between the grip command and the fingers starting to close."""
+  static_friction_ratio: float = 1.0
+  """The object's static friction over its sliding friction (the trial's, drawn or nominal):
+  at least 1. Above 1 the object sticks until the palm's tilt beats the static friction, then
+  slides against the sliding one (``STICK_MM_S``, ``SLIP_MM_S``). MuJoCo's Coulomb contact has
+  one coefficient, so the twin switches its geoms' friction between the two. 1: the twin's one
+  coefficient, as in training."""
   camera_fps: float = 30.0
   camera_latency_s: float = 0.03
   """Exposure to the frame leaving the robot (rendering happens inside it when it fits)."""
@@ -132,6 +138,9 @@ class SimRobotConfig:
         )
     if not 1 <= self.jpeg_quality <= 100:
       raise ValueError(f"jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
+    r = self.static_friction_ratio
+    if not (math.isfinite(r) and 1.0 <= r <= 3.0):
+      raise ValueError(f"static_friction_ratio must be a finite number in [1, 3], got {r}")
     if self.clock_offset_s is not None and not math.isfinite(self.clock_offset_s):
       raise ValueError(f"clock_offset_s must be finite or None, got {self.clock_offset_s}")
     self.env_config()  # the twin's part (object, ranges, latency), refused here, not later
@@ -146,6 +155,13 @@ class SimRobotConfig:
     )
 
 
+SLIP_MM_S = 1.0
+"""With ``static_friction_ratio`` > 1: a stuck object faster than this along the rail has
+broken away, and slides against the sliding friction (resting on a tilted palm, the soft
+contact lets it creep at 0.01-0.05 mm/s)."""
+STICK_MM_S = 0.2
+"""A sliding object slower than this sticks again (static friction): below ``SLIP_MM_S``, so
+the two do not chatter."""
 EXPOSURE_STEP_MM = 0.5
 """Travel between the instants an exposure is rendered at (0.7 px on the default camera,
 under its 0.9 px optical blur)."""
@@ -278,7 +294,9 @@ class TrialTruth:
   seed: int
   goal_mm: float
   friction: float
+  """The sliding friction (and the static one with ``static_friction_ratio`` 1)."""
   mass_g: float
+  static_friction: float = math.nan
   gripped: bool = False
   t_grip_s: float = math.nan
   object_at_grip_mm: float = math.nan
@@ -376,6 +394,7 @@ class SimRobot:
     )
     self._t_phys = now
     self._history.append((now, self.sim.object_mm))
+    self._set_friction(True)
     self._next_tick = now + self.env_cfg.ctrl_dt
     self._next_frame = now
     self._frame_seq = 0
@@ -415,14 +434,34 @@ class SimRobot:
     n = int((t - self._t_phys) / dt + 1e-9)
     if n <= 0:
       return
-    if self._shutter_s <= 0:
+    stick_slip = self.cfg.static_friction_ratio != 1.0
+    if self._shutter_s <= 0 and not stick_slip:
       mujoco.mj_step(self.sim.m, self.sim.d, nstep=n)
       self._t_phys += n * dt
       return
-    for _ in range(n):  # one substep at a time, recording where the object is
+    for _ in range(n):  # one substep at a time: the friction's state, the object's history
+      if stick_slip:
+        self._stick_or_slip()
       mujoco.mj_step(self.sim.m, self.sim.d)
       self._t_phys += dt
-      self._history.append((self._t_phys, self.sim.object_mm))
+      if self._shutter_s > 0:
+        self._history.append((self._t_phys, self.sim.object_mm))
+
+  def _stick_or_slip(self) -> None:
+    """Sets the object's friction for the next substep: the static one while it sticks, the
+    sliding one from its breakaway (faster than ``SLIP_MM_S``) until it sticks again (slower
+    than ``STICK_MM_S``)."""
+    v = abs(self.sim.object_vel_mm_s)
+    if self._sticking and v > SLIP_MM_S:
+      self._set_friction(False)
+    elif not self._sticking and v < STICK_MM_S:
+      self._set_friction(True)
+
+  def _set_friction(self, sticking: bool) -> None:
+    sim = self.sim
+    mu = sim.friction * (self.cfg.static_friction_ratio if sticking else 1.0)
+    sim.m.geom_friction[list(sim.ids.object_geoms), 0] = mu
+    self._sticking = sticking
 
   def _exposed_positions(self, t: float) -> tuple[list[float], np.ndarray | None]:
     """The object's positions (mm) at the ``shutter_times`` of the frame whose last row closes
@@ -494,6 +533,7 @@ class SimRobot:
     if not math.isnan(obj):
       sim.d.qpos[sim.ids.object_y_qpos] = obj / 1000.0
       mujoco.mj_forward(sim.m, sim.d)
+    self._set_friction(True)  # at rest: the static friction (the trial's, at ratio 1)
     self._reset_state()
     self._t_phys = now
     self._history.clear()
@@ -505,6 +545,7 @@ class SimRobot:
       goal_mm=body.goal_mm,
       friction=sim.friction,
       mass_g=sim.mass_g,
+      static_friction=sim.friction * cfg.static_friction_ratio,
     )
     self._trial_t0 = now
     self._start_mm = sim.object_mm
@@ -721,6 +762,9 @@ def _check_flags(args) -> None:
       )
   if not 1 <= args.jpeg_quality <= 100:
     raise ValueError(f"--jpeg-quality must be in [1, 100], got {args.jpeg_quality}")
+  r = args.static_friction_ratio
+  if not (math.isfinite(r) and 1.0 <= r <= 3.0):
+    raise ValueError(f"--static-friction-ratio must be in [1, 3] (static over sliding), got {r}")
   if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s >= 0):
     raise ValueError(
       f"--duration-s must be a finite number >= 0 (leave it out to serve until SIGINT), "
@@ -750,6 +794,12 @@ def main(argv: Sequence[str] | None = None) -> int:
   p.add_argument("--friction", help="LO,HI per-trial friction range (default nominal)")
   p.add_argument("--mass-g", help="LO,HI per-trial mass range in g (default nominal)")
   p.add_argument("--grip-latency-s", type=float, default=0.0)
+  p.add_argument(
+    "--static-friction-ratio",
+    type=float,
+    default=1.0,
+    help="static over sliding friction, 1-3 (default 1: MuJoCo's one coefficient)",
+  )
   p.add_argument("--camera-fps", type=float, default=30.0)
   p.add_argument("--camera-latency-ms", type=float, default=30.0)
   p.add_argument("--jpeg-quality", type=int, default=85)
@@ -792,6 +842,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       friction_range=_range(args.friction, "--friction"),
       mass_range_g=_range(args.mass_g, "--mass-g"),
       grip_latency_s=args.grip_latency_s,
+      static_friction_ratio=args.static_friction_ratio,
       camera_fps=args.camera_fps,
       camera_latency_s=args.camera_latency_ms / 1000.0,
       jpeg_quality=args.jpeg_quality,

@@ -7,7 +7,9 @@ end, so the object slides towards -y; the marker's millimetres are that y) obeys
   at rest while |tan(theta)| <= mu;
   y'' = -g sin(theta) - sign(y') mu g cos(theta) while it slides (and stops when y' reaches 0),
 
-with one friction coefficient ``mu`` for sticking and sliding (MuJoCo's Coulomb friction). The
+with one friction coefficient ``mu`` for sticking and sliding (MuJoCo's Coulomb friction) by
+default; with ``ratios``, a static friction ``mu`` above the sliding one ``mu / ratio`` (the
+object sticks while |tan(theta)| <= mu, then slides against mu / ratio). The
 wrist's angle comes in the robot's feedback, every control tick and a few milliseconds old; the
 camera's detections come a frame period plus 100 ms or more late. ``SlideModel`` integrates the
 equation from the feedback for a grid of ``mu`` at once, fits ``mu`` and the rest position to
@@ -47,20 +49,31 @@ At 0.2 mm a frame had to show the object 0.6 mm from rest to count as moving, an
 were missed late (21-26 of 30 at 15 fps / 100 ms, against 30/30 at 0.1, 0.05 and 0.03 mm;
 docs/DEPLOY_LOOP.md, "The detections' noise"). A real camera's: ``python -m
 regrasp_mjx.deploy.slide LOG.csv`` estimates it from a run's log."""
+RATIO_STEP = 0.05
+"""The static-over-sliding ratios ``ratio_grid`` spans, 1 up to a maximum, in this step."""
 SUBSTEP_S = 0.005
 """The integration step between two feedback samples (at most; the wrist's angle is linear
 between samples)."""
 
 
-def _step(s, v, theta: float, h: float, mus):
+def ratio_grid(max_ratio: float) -> np.ndarray:
+  """The static-over-sliding ratios from 1 to ``max_ratio`` (at least 1) in ``RATIO_STEP``s."""
+  if not (math.isfinite(max_ratio) and 1.0 <= max_ratio <= 3.0):
+    raise ValueError(f"max_ratio must be in [1, 3], got {max_ratio}")
+  return np.round(1.0 + RATIO_STEP * np.arange(round((max_ratio - 1.0) / RATIO_STEP) + 1), 6)
+
+
+def _step(s, v, theta: float, h: float, mus, mus_slide):
   """Advances positions ``s`` and velocities ``v`` (one per ``mus``) by ``h`` seconds at the
-  constant angle ``theta``: a slide decelerates to rest and stays there; a rest breaks away
-  when the drive beats friction."""
+  constant angle ``theta``: a slide decelerates to rest (against its sliding friction
+  ``mus_slide``) and stays there; a rest breaks away when the drive beats its static friction
+  ``mus``."""
   drive = -G_MM_S2 * math.sin(theta)
-  fric = mus * (G_MM_S2 * math.cos(theta))
+  g_cos = G_MM_S2 * math.cos(theta)
+  fric = mus_slide * g_cos
   moving = v != 0.0
   a = np.where(moving, drive - np.sign(v) * fric, 0.0)
-  breaks = ~moving & (abs(drive) > fric)
+  breaks = ~moving & (abs(drive) > mus * g_cos)
   a = np.where(breaks, drive - math.copysign(1.0, drive) * fric, a)
   v_new = v + a * h
   stops = moving & (v_new * v < 0.0)
@@ -68,16 +81,20 @@ def _step(s, v, theta: float, h: float, mus):
   return s + v * dt + 0.5 * a * dt * dt, np.where(stops, 0.0, v_new)
 
 
-def advance(s: float, v: float, theta: float, h: float, mu: float) -> tuple[float, float]:
+def advance(
+  s: float, v: float, theta: float, h: float, mu: float, mu_slide: float | None = None
+) -> tuple[float, float]:
   """One object's (position, velocity) ``h`` seconds on at the constant angle ``theta``: in
-  closed form, a slide that stops within ``h`` then rests or breaks away the other way."""
+  closed form, a slide that stops within ``h`` then rests or breaks away the other way.
+  ``mu`` is the static friction, ``mu_slide`` the sliding one (None: ``mu``)."""
   drive = -G_MM_S2 * math.sin(theta)
-  fric = mu * G_MM_S2 * math.cos(theta)
+  fric = (mu if mu_slide is None else mu_slide) * G_MM_S2 * math.cos(theta)
+  stick = mu * G_MM_S2 * math.cos(theta)
   for _ in range(2):
     if h <= 0:
       break
     if v == 0.0:
-      if abs(drive) <= fric:
+      if abs(drive) <= stick:
         return s, 0.0
       a = drive - math.copysign(fric, drive)
       return s + 0.5 * a * h * h, a * h
@@ -91,21 +108,36 @@ def advance(s: float, v: float, theta: float, h: float, mu: float) -> tuple[floa
 
 
 class SlideModel:
-  """Integrates the slide for every ``mus`` from the wrist's angle (``add_tilt``) and fits the
-  camera's detections (``add_detection``) with ``fit``; ``predict`` extrapolates one of them.
+  """Integrates the slide for every candidate friction from the wrist's angle (``add_tilt``)
+  and fits the camera's detections (``add_detection``) with ``fit``; ``predict`` extrapolates
+  one of them.
 
   ``noise_mm``: the detections' noise, one standard deviation. ``fit`` keeps the candidates
   whose sum of squared residuals is within 9 noise variances of the best (a 3-sigma interval
-  for one parameter).
+  for one parameter). The candidates: each static friction of ``mus`` (ascending) with each
+  static-over-sliding ratio of ``ratios`` (``ratio_grid``; the default, 1 alone, is one
+  friction for both), ``mus[i]`` and ``mus_slide[i]`` for candidate ``i``, the ratios
+  innermost, so the static frictions stay in ascending order.
   """
 
   def __init__(
-    self, noise_mm: float = NOISE_MM, mus: np.ndarray = MU_GRID, substep_s: float = SUBSTEP_S
+    self,
+    noise_mm: float = NOISE_MM,
+    mus: np.ndarray = MU_GRID,
+    substep_s: float = SUBSTEP_S,
+    ratios: np.ndarray = (1.0,),
   ):
     if not (math.isfinite(noise_mm) and noise_mm > 0):
       raise ValueError(f"noise_mm must be finite and > 0, got {noise_mm}")
+    ratios = np.asarray(ratios, np.float64)
+    if ratios.ndim != 1 or not ratios.size or not np.all(ratios >= 1.0):
+      raise ValueError(f"ratios must be static over sliding frictions, each >= 1, got {ratios}")
     self.noise_mm = noise_mm
-    self.mus = np.asarray(mus, np.float64)
+    mus = np.asarray(mus, np.float64)
+    self.ratios = ratios
+    self.mus = np.repeat(mus, ratios.size)
+    self.ratio = np.tile(ratios, mus.size)
+    self.mus_slide = self.mus if ratios.size == 1 and ratios[0] == 1.0 else self.mus / self.ratio
     self.substep_s = substep_s
     self.reset()
 
@@ -141,7 +173,7 @@ class SlideModel:
     n = max(1, math.ceil((t - t0) / self.substep_s - 1e-9))
     h = (t - t0) / n
     for k in range(n):
-      s, v = _step(s, v, th0 + (theta - th0) * (k + 0.5) / n, h, self.mus)
+      s, v = _step(s, v, th0 + (theta - th0) * (k + 0.5) / n, h, self.mus, self.mus_slide)
     self._t.append(t)
     self._theta.append(theta)
     self._s.append(s)
@@ -198,13 +230,14 @@ class SlideModel:
     """The candidates the detections allow: within 9 noise variances of the best."""
     return self._interval()[1]
 
-  def fit(self, prior: float | None = None) -> int | None:
+  def fit(self, prior: float | None = None, prior_ratio: float = 1.0) -> int | None:
     """The index into ``mus`` to predict with, or None when the detections cannot say.
 
     The stickiest candidate ruled out (the object was seen to move): the best. Otherwise the
     object may still be at rest, and every candidate from ``lower_bound()`` up is as good:
     ``prior`` (the nearest candidate) if it is among them, else None (it would have moved under
-    the prior, and nothing says when it will)."""
+    the prior, and nothing says when it will). ``prior`` is a static friction, with
+    ``prior_ratio`` (the nearest of ``ratios``) its sliding one's."""
     if self.n == 0:
       return None
     best, ok = self._interval()
@@ -212,7 +245,8 @@ class SlideModel:
       return best
     if prior is None:
       return None
-    i = int(np.argmin(np.abs(self.mus - prior)))
+    j = int(np.argmin(np.abs(self.ratios - prior_ratio)))
+    i = int(np.argmin(np.abs(self.mus[j :: self.ratios.size] - prior))) * self.ratios.size + j
     return i if i >= self._lower_index(ok) else None
 
   def _lower_index(self, ok: np.ndarray) -> int:
@@ -220,11 +254,17 @@ class SlideModel:
     return int(bad[-1]) + 1 if bad.size else 0
 
   def identified(self) -> float | None:
-    """``mu`` if the detections pin it (the object was seen to move), else None."""
+    """The static friction if the detections pin it (the object was seen to move), else
+    None (``identified_index`` for the candidate, and so its sliding friction)."""
+    i = self.identified_index()
+    return None if i is None else float(self.mus[i])
+
+  def identified_index(self) -> int | None:
+    """The best candidate if the detections pin it (the object was seen to move), else None."""
     if self.n == 0:
       return None
     best, ok = self._interval()
-    return None if ok[-1] else float(self.mus[best])
+    return None if ok[-1] else best
 
   def lower_bound(self) -> float:
     """The smallest ``mu`` from which on every candidate fits (0 without detections): the
@@ -240,12 +280,12 @@ class SlideModel:
   def predict(self, i: int, t: float, theta_now: float, t_end: float) -> tuple[float, float]:
     """Candidate ``i``'s (position, velocity) at ``t_end``: integrated from the last wrist sample
     to ``t`` with the angle going linearly to ``theta_now``, then held at ``theta_now``."""
-    mu = float(self.mus[i])
+    mu, mu_slide = float(self.mus[i]), float(self.mus_slide[i])
     s, v = float(self._s[-1][i]), float(self._v[-1][i])
     t0, th0 = self._t[-1], self._theta[-1]
     if t > t0:
-      s, v = advance(s, v, 0.5 * (th0 + theta_now), t - t0, mu)
-    s, v = advance(s, v, theta_now, t_end - max(t, t0), mu)
+      s, v = advance(s, v, 0.5 * (th0 + theta_now), t - t0, mu, mu_slide)
+    s, v = advance(s, v, theta_now, t_end - max(t, t0), mu, mu_slide)
     return self.rest_mm(i) + s, v
 
 
@@ -262,15 +302,19 @@ def _float(row: dict, key: str) -> float:
     return math.nan
 
 
-def fit_log(path: str | os.PathLike, noise_mm: float = NOISE_MM) -> list[dict]:
+def fit_log(
+  path: str | os.PathLike, noise_mm: float = NOISE_MM, ratio_max: float = 1.0
+) -> list[dict]:
   """Per trial of a controller's ``--log`` CSV (any grip model): the slide fitted to the trial's
   detections captured before its grip command, from the wrist angles its ticks logged.
 
-  Each dict: ``trial``, ``detections``, ``friction`` (None when the detections never showed the
-  object moving), ``breakaway_rad`` (atan of it), ``lower_bound`` (the least friction they
-  allow), ``rest_mm`` and ``rms_mm`` (the fit's), ``sse_mm2`` (its sum of squared residuals;
-  None, like those two, when the friction is). Raises ``ValueError`` naming the file when it
-  is not such a log."""
+  Each dict: ``trial``, ``detections``, ``friction`` (the static one; None when the detections
+  never showed the object moving), ``ratio`` (static over sliding, of
+  ``ratio_grid(ratio_max)``), ``sliding`` (the sliding friction), ``breakaway_rad`` (atan of the
+  static one), ``lower_bound`` (the least friction they allow), ``rest_mm`` and ``rms_mm`` (the
+  fit's), ``sse_mm2`` (its sum of squared residuals; None, like those from ``ratio`` on but
+  ``lower_bound``, when the friction is). Raises ``ValueError`` naming the file when it is not
+  such a log."""
   try:
     with open(path, newline="") as f:
       rows = list(csv.DictReader(f))
@@ -286,7 +330,7 @@ def fit_log(path: str | os.PathLike, noise_mm: float = NOISE_MM) -> list[dict]:
     trials.setdefault(r["trial"], []).append(r)
   out = []
   for trial, rs in trials.items():
-    model = SlideModel(noise_mm)
+    model = SlideModel(noise_mm, ratios=ratio_grid(ratio_max))
     t_grip = min((_float(r, "t_s") for r in rs if r["phase"] == "grip"), default=math.inf)
     t_seen = -math.inf
     for r in rs:
@@ -296,15 +340,16 @@ def fit_log(path: str | os.PathLike, noise_mm: float = NOISE_MM) -> list[dict]:
       if math.isfinite(td) and t_seen < td < t_grip:
         t_seen = td
         model.add_detection(td, _float(r, "marker_mm"))
-    mu = model.identified()
-    e = model.sse()
-    i = int(np.argmin(e)) if mu is not None else None
-    sse = max(float(e[i]), 0.0) if i is not None else None
+    i = model.identified_index()
+    mu = None if i is None else float(model.mus[i])
+    sse = max(float(model.sse()[i]), 0.0) if i is not None else None
     out.append(
       {
         "trial": int(trial) if trial.isdigit() else trial,
         "detections": model.n,
         "friction": mu,
+        "ratio": float(model.ratio[i]) if i is not None else None,
+        "sliding": float(model.mus_slide[i]) if i is not None else None,
         "breakaway_rad": math.atan(mu) if mu is not None else None,
         "lower_bound": model.lower_bound(),
         "rest_mm": model.rest_mm(i) if i is not None else None,
@@ -341,12 +386,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     default=NOISE_MM,
     help="the detections' noise the fit assumes, 1 sd (the controller's --slide-noise-mm)",
   )
+  p.add_argument(
+    "--ratio-max",
+    type=float,
+    default=1.0,
+    help="fit a static friction above the sliding one, up to this ratio (the controller's "
+    "--slide-ratio-max; default 1: one friction)",
+  )
   args = p.parse_args(argv)
   if not (math.isfinite(args.noise_mm) and args.noise_mm > 0):
     print(f"error: --noise-mm must be finite and > 0, got {args.noise_mm}", file=sys.stderr)
     return 2
+  if not (math.isfinite(args.ratio_max) and 1.0 <= args.ratio_max <= 3.0):
+    print(f"error: --ratio-max must be in [1, 3], got {args.ratio_max}", file=sys.stderr)
+    return 2
   try:
-    results = fit_log(args.log, args.noise_mm)
+    results = fit_log(args.log, args.noise_mm, args.ratio_max)
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
@@ -357,8 +412,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"friction at least {r['lower_bound']:.3f}"
       )
     else:
+      two = f", sliding {r['sliding']:.3f} (ratio {r['ratio']:.2f})" if args.ratio_max > 1 else ""
       print(
-        f"trial {r['trial']}: friction {r['friction']:.3f} (breakaway at "
+        f"trial {r['trial']}: friction {r['friction']:.3f}{two} (breakaway at "
         f"{r['breakaway_rad']:.3f} rad), rest {r['rest_mm']:+.2f} mm, rms {r['rms_mm']:.2f} mm "
         f"over {r['detections']} detections"
       )
@@ -367,6 +423,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(
       f"{len(mus)} of {len(results)} trials pinned it: median {np.median(mus):.3f} "
       f"(range {min(mus):.3f}-{max(mus):.3f}); --slide-friction {np.median(mus):.3f}"
+      + (
+        f" --slide-ratio {np.median([r['ratio'] for r in results if r['ratio'] is not None]):.2f}"
+        if args.ratio_max > 1
+        else ""
+      )
     )
     noise = pooled_noise_mm(results)
     if noise is not None:
