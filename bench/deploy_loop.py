@@ -109,6 +109,8 @@ def run_cell(
     robot_cmd.append(f"--grip-latency-s={args.grip_latency_s}")
   if args.static_friction_ratio != 1.0:
     robot_cmd.append(f"--static-friction-ratio={args.static_friction_ratio}")
+  if args.wrist_offset_rad:
+    robot_cmd.append(f"--wrist-offset-rad={args.wrist_offset_rad}")
   if args.friction:
     robot_cmd.append(f"--friction={args.friction}")
   if args.mass_g:
@@ -197,6 +199,7 @@ def run_cell(
     "grip_lead_gain": args.grip_lead_gain,
     "robot_grip_latency_s": args.grip_latency_s,
     "robot_static_friction_ratio": args.static_friction_ratio,
+    "robot_wrist_offset_rad": args.wrist_offset_rad,
     "hold_s": hold_s,
     "trials": trials,
     "wall_s": wall,
@@ -345,6 +348,12 @@ def main(argv: list[str] | None = None) -> int:
     default=1.0,
     help="the simulated object's static over sliding friction (simrobot's "
     "--static-friction-ratio; default 1)",
+  )
+  p.add_argument(
+    "--wrist-offset-rad",
+    type=float,
+    default=0.0,
+    help="the simulated wrist encoder's zero off level (simrobot's --wrist-offset-rad)",
   )
   p.add_argument("--friction", help="LO,HI per-trial friction (default nominal)")
   p.add_argument("--mass-g", help="LO,HI per-trial mass (default nominal)")

@@ -221,6 +221,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
       sim + ["--static-friction-ratio", "0.5"],
       "--static-friction-ratio must be in [1, 3] (static over sliding), got 0.5",
     ),
+    (sim + ["--wrist-offset-rad", "1"], "--wrist-offset-rad must be in [-0.2, 0.2], got 1.0"),
     (sim + ["--noise-sigma", "nan"], "--noise-sigma must be a finite number >= 0, got nan"),
     (sim + ["--camera-fps", "inf"], "--camera-fps must be a finite number > 0, got inf"),
     (sim + ["--exposure-ms", "nan"], "--exposure-ms must be a finite number >= 0, got nan"),

@@ -264,6 +264,27 @@ def test_static_friction_holds_the_object_until_breakaway_then_the_sliding_one_d
     simrobot.SimRobotConfig(static_friction_ratio=0.9)
 
 
+def test_a_wrist_offset_shifts_what_the_encoder_reports_and_where_commands_go():
+  # The encoder's zero 0.05 rad off level: FEEDBACK reads the palm's angle minus it, and a
+  # COMMAND's 0.1 rad puts the palm's servo target at 0.15 rad.
+  cfg = simrobot.SimRobotConfig(wrist_offset_rad=0.05)
+  with (
+    contextlib.closing(simrobot.SimRobot(cfg, camera_bind=None)) as robot,
+    socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer,
+  ):
+    peer.bind(("127.0.0.1", 0))
+    peer.settimeout(5.0)
+    robot.link.peer = peer.getsockname()
+    sim, t = robot.sim, robot._t_phys
+    robot._command, robot._armed, robot._t_command = protocol.Command(0.1, 0.0), True, t
+    robot._tick(t)
+    assert sim.d.ctrl[sim.ids.wrist_act] == pytest.approx(0.15)
+    msg = protocol.decode(peer.recv(2048))
+    assert msg.body.wrist_angle_rad == pytest.approx(sim.wrist_rad - 0.05)
+  with pytest.raises(ValueError, match=r"wrist_offset_rad must be a finite number in \[-0.2"):
+    simrobot.SimRobotConfig(wrist_offset_rad=0.3)
+
+
 def test_a_rolling_shutter_sees_the_marker_at_its_row_and_the_controller_times_it_there():
   # 30 ms from the top row to the bottom one: the robot renders instants over the readout and
   # weighs them per row, stamps the frame at the middle row, and the controller's
@@ -663,7 +684,8 @@ def test_the_tilt_model_grips_at_the_goal_behind_a_slow_late_camera(tilt, tmp_pa
   # 15 fps and 100 ms: a frame is 0.1-0.17 s old, and the object covers the goal's 40 mm in
   # about 0.3 s from its breakaway. The tilt model follows it from the wrist's feedback; its
   # friction comes from the first trial's detections (no prior), and with slide_learn the
-  # second trial starts from what the first learnt.
+  # second trial, the same way (+y), starts from what the first learnt; the other way has
+  # learnt nothing yet.
   tilt_cfg = {"grip_model": "tilt", "hold_s": 0.25, "stop_s": 0.6, "slide_learn": True}
   cfg = run.ControllerConfig(**{**FAST, **tilt_cfg})
   robot_cfg = simrobot.SimRobotConfig(camera_fps=15.0, camera_latency_s=0.1)
@@ -672,12 +694,12 @@ def test_the_tilt_model_grips_at_the_goal_behind_a_slow_late_camera(tilt, tmp_pa
     controller(robot, tilt, cfg) as (ctrl, tap, rows),
   ):
     first = ctrl.run_trial(40.0, seed=1, trial=0)
-    second = ctrl.run_trial(-35.0, seed=2, trial=1)
+    second = ctrl.run_trial(35.0, seed=2, trial=1)
     robot.stop()
   for s, truth in zip((first, second), robot.trials, strict=True):
     assert s.outcome == "done" and truth.success, (s.line(), truth)
     assert s.slide_friction == pytest.approx(0.3, abs=0.01), s.line()
-  assert ctrl.slide_friction == second.slide_friction
+  assert ctrl.slide_priors == {1.0: (second.slide_friction, 1.0), -1.0: (None, 1.0)}
   assert f"friction {first.slide_friction:.3f}" in first.line()
   # In real time, every tick of the second trial's approach (from the learnt prior on), the
   # model's position matched what the camera saw at that time, frames that came 0.1 s later.

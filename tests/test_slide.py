@@ -228,6 +228,10 @@ def test_fit_log_reads_a_controllers_log_and_prints_the_friction(tmp_path, capsy
   assert "above the --noise-mm 0.01 assumed" in capsys.readouterr().out
   # One friction by default; with --ratio-max the static one and the sliding one apart.
   assert fits[0]["ratio"] == 1.0 and fits[0]["sliding"] == fits[0]["friction"]
+  assert fits[0]["direction"] == 1.0 and fits[1]["direction"] is None  # the ramp slides to +y
+  # A wrist 0.06 rad off level: 0.3 seems 0.366 one way and 0.236 the other.
+  off, mu = slide.level_offset(math.tan(math.atan(0.3) + 0.06), math.tan(math.atan(0.3) - 0.06))
+  assert (off, mu) == (pytest.approx(0.06), pytest.approx(0.3))
   assert slide.main([str(path), "--ratio-max", "1.5"]) == 0
   out = capsys.readouterr().out
   assert "trial 0: friction 0.3" in out and ", sliding 0." in out and "--slide-ratio 1." in out

@@ -598,8 +598,9 @@ class ControllerConfig:
   moving. None (the default): no grip before the detections show it moving; then its friction
   is fitted to them."""
   slide_learn: bool = False
-  """Carry the friction a trial's detections pinned into the next trial's prior (a trial that
-  never showed the object moving can only raise it). Off by default: with a friction that
+  """Carry the friction a trial's detections pinned into the prior of the next trial that
+  travels the same way, towards +y or -y (a trial that never showed the object moving can
+  only raise it; ``Controller.slide_priors``). Off by default: with a friction that
   varies from trial to trial, the last object's friction, when lower, made the model grip
   objects that had not moved yet (2 of 30 at 15 fps / 100 ms, friction 0.2-0.4, 28/30 in all;
   30/30 with no prior; docs/DEPLOY_LOOP.md, "The detections' noise"). For one object turn it
@@ -988,12 +989,14 @@ class Controller:
     self.grip_lead_s = cfg.grip_lead_s
     """The lead the next trial grips with: ``cfg.grip_lead_s``, then learnt when
     ``cfg.grip_lead_gain`` > 0."""
-    self.slide_friction = cfg.slide_friction
-    """The ``tilt`` model's prior for the next trial: ``cfg.slide_friction``, then learnt with
-    ``cfg.slide_learn``."""
-    self.slide_ratio = cfg.slide_ratio
-    """The prior's static over sliding friction: ``cfg.slide_ratio``, then learnt with
-    ``slide_friction``."""
+    self.slide_priors = {d: (cfg.slide_friction, cfg.slide_ratio) for d in (1.0, -1.0)}
+    """The ``tilt`` model's prior, (friction, static over sliding), for the next trial that
+    travels towards +y (1.0) or -y (-1.0): ``cfg.slide_friction`` and ``cfg.slide_ratio``, then
+    learnt with ``cfg.slide_learn`` from the trials that travelled that way. Apart, because a
+    wrist whose zero is off level by ``o`` makes the friction seem tan(atan(mu) + o) one way and
+    tan(atan(mu) - o) the other (0.366 and 0.234 for 0.3 at 0.06 rad on the simulated robot),
+    and another way's prior would grip early or not help (docs/DEPLOY_LOOP.md, "A wrist whose
+    zero is off level")."""
     self.slide = (
       slide.SlideModel(cfg.slide_noise_mm, ratios=slide.ratio_grid(cfg.slide_ratio_max))
       if cfg.grip_model == "tilt"
@@ -1215,7 +1218,8 @@ class Controller:
 
       slide_mm = slide_v = math.nan
       if self.slide is not None and fb is not None and phase == Phase.APPROACH:
-        mu_fit = self.slide.fit(self.slide_friction, self.slide_ratio)
+        prior = self.slide_priors.get(direction, (None, 1.0))  # none before a marker
+        mu_fit = self.slide.fit(*prior)
         angle_now = angle + fb.vel_rad_s * (now - fb.t_meas)  # the wrist since its feedback
         if mu_fit is not None:
           slide_mm, slide_v = self.slide.predict(mu_fit, now, angle_now, now)
@@ -1360,13 +1364,14 @@ class Controller:
     i_mu = self.slide.identified_index() if self.slide is not None else None
     mu = None if i_mu is None else float(self.slide.mus[i_mu])
     ratio = math.nan if i_mu is None else float(self.slide.ratio[i_mu])
-    if self.slide is not None and cfg.slide_learn:
+    if self.slide is not None and cfg.slide_learn and direction in self.slide_priors:
       # What the detections up to the grip said: the friction, or (seen only at rest) a lower
-      # bound, which raises a prior the object stuck beyond.
+      # bound, which raises a prior the object stuck beyond; for this direction of travel.
+      prior, prior_ratio = self.slide_priors[direction]
       if mu is not None:
-        self.slide_friction, self.slide_ratio = mu, ratio
-      elif self.slide_friction is not None and self.slide.n:
-        self.slide_friction = max(self.slide_friction, self.slide.lower_bound())
+        self.slide_priors[direction] = (mu, ratio)
+      elif prior is not None and self.slide.n:
+        self.slide_priors[direction] = (max(prior, self.slide.lower_bound()), prior_ratio)
     return TrialSummary(
       trial=trial,
       goal_mm=goal_mm,
@@ -1522,8 +1527,9 @@ def add_slide_args(p: argparse.ArgumentParser, d: ControllerConfig) -> None:
   p.add_argument(
     "--slide-learn",
     action="store_true",
-    help="carry each trial's fitted friction into the next trial's prior (--slide-friction "
-    "the first's): the tilt model may then grip before the frames show the object moving",
+    help="carry each trial's fitted friction into the prior of the next trial that travels "
+    "the same way (--slide-friction the first's): the tilt model may then grip before the "
+    "frames show the object moving",
   )
 
 
@@ -1704,9 +1710,16 @@ def main(argv: Sequence[str] | None = None) -> int:
       f"overruns {ctrl.counts['overruns']}"
       + (f"; learnt lead {ctrl.grip_lead_s:.3f} s" if cfg.grip_lead_gain > 0 else "")
       + (
-        f"; learnt friction {ctrl.slide_friction:.3f}"
-        + (f" (ratio {ctrl.slide_ratio:.2f})" if cfg.slide_ratio_max > 1 else "")
-        if ctrl.slide_friction is not None and cfg.slide_learn and cfg.grip_model == "tilt"
+        "; learnt friction "
+        + ", ".join(
+          f"{'+y' if d > 0 else '-y'} {mu:.3f}"
+          + (f" (ratio {r:.2f})" if cfg.slide_ratio_max > 1 else "")
+          for d, (mu, r) in ctrl.slide_priors.items()
+          if mu is not None
+        )
+        if cfg.slide_learn
+        and cfg.grip_model == "tilt"
+        and any(mu is not None for mu, _ in ctrl.slide_priors.values())
         else ""
       ),
       flush=True,

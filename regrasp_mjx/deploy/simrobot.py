@@ -90,6 +90,10 @@ class SimRobotConfig:
   slides against the sliding one (``STICK_MM_S``, ``SLIP_MM_S``). MuJoCo's Coulomb contact has
   one coefficient, so the twin switches its geoms' friction between the two. 1: the twin's one
   coefficient, as in training."""
+  wrist_offset_rad: float = 0.0
+  """The wrist encoder's zero, off level by this (rad): FEEDBACK reports the palm's angle minus
+  it, and a COMMAND's target is taken in the encoder's angle (the palm goes to target + this).
+  0: level at zero, as in training."""
   camera_fps: float = 30.0
   camera_latency_s: float = 0.03
   """Exposure to the frame leaving the robot (rendering happens inside it when it fits)."""
@@ -138,6 +142,10 @@ class SimRobotConfig:
         )
     if not 1 <= self.jpeg_quality <= 100:
       raise ValueError(f"jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
+    if not (math.isfinite(self.wrist_offset_rad) and abs(self.wrist_offset_rad) <= 0.2):
+      raise ValueError(
+        f"wrist_offset_rad must be a finite number in [-0.2, 0.2], got {self.wrist_offset_rad}"
+      )
     r = self.static_friction_ratio
     if not (math.isfinite(r) and 1.0 <= r <= 3.0):
       raise ValueError(f"static_friction_ratio must be a finite number in [1, 3], got {r}")
@@ -591,7 +599,8 @@ class SimRobot:
         self._target = self._braking
       else:
         self._braking = None
-        self._target = float(np.clip(cmd.wrist_target_rad, -0.88, 0.88))
+        target = cmd.wrist_target_rad + cfg.wrist_offset_rad  # the encoder's angle to the palm's
+        self._target = float(np.clip(target, -0.88, 0.88))
       self._grip = cmd.grip >= 0.5
     finger = float(mdp.finger_target(self._grip, self._grip_steps, ecfg))
     self._grip_steps = self._grip_steps + 1 if self._grip else 0
@@ -614,7 +623,8 @@ class SimRobot:
     if timed_out:
       faults |= protocol.Fault.COMM_TIMEOUT
     grip_state = float(np.clip(finger / mdp.FINGER_CLOSED, 0.0, 1.0))
-    data = self.link.sender.pack(protocol.Feedback(angle, vel, grip_state, faults), t_send=t)
+    measured = angle - cfg.wrist_offset_rad if finite else 0.0  # the encoder's
+    data = self.link.sender.pack(protocol.Feedback(measured, vel, grip_state, faults), t_send=t)
     self.counts["feedback_sent"] += self.link.send_bytes(data)
 
   # -- camera ----------------------------------------------------------------------------------
@@ -765,6 +775,8 @@ def _check_flags(args) -> None:
   r = args.static_friction_ratio
   if not (math.isfinite(r) and 1.0 <= r <= 3.0):
     raise ValueError(f"--static-friction-ratio must be in [1, 3] (static over sliding), got {r}")
+  if not (math.isfinite(args.wrist_offset_rad) and abs(args.wrist_offset_rad) <= 0.2):
+    raise ValueError(f"--wrist-offset-rad must be in [-0.2, 0.2], got {args.wrist_offset_rad}")
   if args.duration_s is not None and not (math.isfinite(args.duration_s) and args.duration_s >= 0):
     raise ValueError(
       f"--duration-s must be a finite number >= 0 (leave it out to serve until SIGINT), "
@@ -799,6 +811,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     type=float,
     default=1.0,
     help="static over sliding friction, 1-3 (default 1: MuJoCo's one coefficient)",
+  )
+  p.add_argument(
+    "--wrist-offset-rad",
+    type=float,
+    default=0.0,
+    help="the wrist encoder's zero off level (rad, |x| <= 0.2; default 0)",
   )
   p.add_argument("--camera-fps", type=float, default=30.0)
   p.add_argument("--camera-latency-ms", type=float, default=30.0)
@@ -843,6 +861,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       mass_range_g=_range(args.mass_g, "--mass-g"),
       grip_latency_s=args.grip_latency_s,
       static_friction_ratio=args.static_friction_ratio,
+      wrist_offset_rad=args.wrist_offset_rad,
       camera_fps=args.camera_fps,
       camera_latency_s=args.camera_latency_ms / 1000.0,
       jpeg_quality=args.jpeg_quality,

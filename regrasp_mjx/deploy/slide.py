@@ -20,10 +20,11 @@ pin it; an object seen only at rest bounds it from below (it has not broken away
 ``fit`` then takes a prior ``mu`` (given, or learnt from earlier trials) if the detections
 allow it. Left out: the
 palm's rotation (centrifugal ``omega^2 y``, well under 1 % of g sin(theta) at the policy's
-0.4 rad/s), an offset of the wrist's zero from level, and any difference between static and
-sliding friction. On the simulated robot the model fitted each of 20 trials' detections up to
-the grip within 0.02-0.07 mm rms (docs/DEPLOY_LOOP.md). ``fit_log`` and ``python -m
-regrasp_mjx.deploy.slide LOG.csv`` refit a controller's log, trial by trial.
+0.4 rad/s) and an offset of the wrist's zero from level, which a friction fitted per trial
+takes in as tan(atan(mu) +- offset), one value each way (``level_offset`` recovers both). On
+the simulated robot the model fitted each of 20 trials' detections up to the grip within
+0.02-0.07 mm rms (docs/DEPLOY_LOOP.md). ``fit_log`` and ``python -m regrasp_mjx.deploy.slide
+LOG.csv`` refit a controller's log, trial by trial.
 """
 
 from __future__ import annotations
@@ -312,8 +313,9 @@ def fit_log(
   never showed the object moving), ``ratio`` (static over sliding, of
   ``ratio_grid(ratio_max)``), ``sliding`` (the sliding friction), ``breakaway_rad`` (atan of the
   static one), ``lower_bound`` (the least friction they allow), ``rest_mm`` and ``rms_mm`` (the
-  fit's), ``sse_mm2`` (its sum of squared residuals; None, like those from ``ratio`` on but
-  ``lower_bound``, when the friction is). Raises ``ValueError`` naming the file when it is not
+  fit's), ``sse_mm2`` (its sum of squared residuals), ``direction`` (1.0: it slid towards +y,
+  -1.0: towards -y; None, like those from ``ratio`` on but ``lower_bound``, when the friction
+  is). Raises ``ValueError`` naming the file when it is not
   such a log."""
   try:
     with open(path, newline="") as f:
@@ -332,14 +334,14 @@ def fit_log(
   for trial, rs in trials.items():
     model = SlideModel(noise_mm, ratios=ratio_grid(ratio_max))
     t_grip = min((_float(r, "t_s") for r in rs if r["phase"] == "grip"), default=math.inf)
-    t_seen = -math.inf
+    t_seen, last = -math.inf, math.nan
     for r in rs:
       t = _float(r, "t_s")
       model.add_tilt(t - _float(r, "feedback_age_s"), _float(r, "wrist_rad"))
       td = t - _float(r, "marker_age_s")
       if math.isfinite(td) and t_seen < td < t_grip:
-        t_seen = td
-        model.add_detection(td, _float(r, "marker_mm"))
+        t_seen, last = td, _float(r, "marker_mm")
+        model.add_detection(td, last)
     i = model.identified_index()
     mu = None if i is None else float(model.mus[i])
     sse = max(float(model.sse()[i]), 0.0) if i is not None else None
@@ -354,10 +356,21 @@ def fit_log(
         "lower_bound": model.lower_bound(),
         "rest_mm": model.rest_mm(i) if i is not None else None,
         "rms_mm": math.sqrt(sse / model.n) if sse is not None else None,
+        "direction": (1.0 if last > model.rest_mm(i) else -1.0) if i is not None else None,
         "sse_mm2": sse,
       }
     )
   return out
+
+
+def level_offset(mu_pos: float, mu_neg: float) -> tuple[float, float]:
+  """(offset, friction) of a wrist whose zero is off level, from the frictions the slides
+  towards +y and -y seemed to have: a palm at ``offset`` rad when the wrist reads 0 breaks the
+  object away towards +y at a reading of -(atan(mu) + offset) and towards -y at atan(mu) -
+  offset (a positive angle slides it towards -y), so ``mu_pos`` = tan(atan(mu) + offset) and
+  ``mu_neg`` = tan(atan(mu) - offset)."""
+  a_pos, a_neg = math.atan(mu_pos), math.atan(mu_neg)
+  return 0.5 * (a_pos - a_neg), math.tan(0.5 * (a_pos + a_neg))
 
 
 def pooled_noise_mm(fits: Sequence[dict]) -> float | None:
@@ -429,6 +442,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         else ""
       )
     )
+    ways = {
+      d: [r["friction"] for r in results if r["friction"] is not None and r["direction"] == d]
+      for d in (1.0, -1.0)
+    }
+    if ways[1.0] and ways[-1.0]:
+      mu_pos, mu_neg = float(np.median(ways[1.0])), float(np.median(ways[-1.0]))
+      off, mu = level_offset(mu_pos, mu_neg)
+      print(
+        f"towards +y: median {mu_pos:.3f} ({len(ways[1.0])} trials); towards -y: median "
+        f"{mu_neg:.3f} ({len(ways[-1.0])}): the wrist's zero {off:+.3f} rad off level (the "
+        f"palm's angle when it reads 0), friction {mu:.3f} at level (--slide-learn learns "
+        "each way apart)"
+      )
     noise = pooled_noise_mm(results)
     if noise is not None:
       # Above the noise assumed, the fit's interval was too narrow for these detections.
