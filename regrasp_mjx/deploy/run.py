@@ -602,8 +602,9 @@ class ControllerConfig:
   travels the same way, towards +y or -y (a trial that never showed the object moving can
   only raise it; ``Controller.slide_priors``). Off by default: with a friction that
   varies from trial to trial, the last object's friction, when lower, made the model grip
-  objects that had not moved yet (2 of 30 at 15 fps / 100 ms, friction 0.2-0.4, 28/30 in all;
-  30/30 with no prior; docs/DEPLOY_LOOP.md, "The detections' noise"). For one object turn it
+  objects that had not moved yet (2 of 30 at 15 fps / 100 ms, friction 0.2-0.4, 28/30 in all,
+  with one prior for both directions; 30/30 with no prior; docs/DEPLOY_LOOP.md, "The
+  detections' noise"). For one object turn it
   on: without a prior the model waits for a frame that shows the slide, and with a slower
   camera that frame comes too late (15 fps / 100 ms with blur and a rolling shutter: 16-17/30
   without, 29/30 with, the miss its first trial)."""
