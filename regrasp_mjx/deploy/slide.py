@@ -138,7 +138,7 @@ class SlideModel:
     self.ratios = ratios
     self.mus = np.repeat(mus, ratios.size)
     self.ratio = np.tile(ratios, mus.size)
-    self.mus_slide = self.mus if ratios.size == 1 and ratios[0] == 1.0 else self.mus / self.ratio
+    self.mus_slide = self.mus / self.ratio  # exactly mus at ratio 1
     self.substep_s = substep_s
     self.reset()
 
