@@ -87,6 +87,10 @@ class RunResult:
   """The part of ``setup_s`` spent starting jax's backend (on a GPU: the CUDA context), or
   waiting for it: train.py starts it during its imports (``cmdline.start_jax``), so this is
   what they did not hide."""
+  overlap_s: float = 0.0
+  """The part of the epoch-0 evaluation that ran while the epoch was still compiling, so counted
+  in both ``compile_s`` and ``eval_s``: the timed parts less this add up to ``wall_s`` (less the
+  untimed gaps)."""
 
 
 def compile_fns(trainer: training.Trainer, state, meanwhile=None):
@@ -293,7 +297,7 @@ def train(
   eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
   t0 = time.perf_counter()
   setup_s = t0 - wall0
-  eval_s, evaluated_at = 0.0, None
+  eval_s, evaluated_at, overlap_s = 0.0, None, 0.0
   if found is None:
 
     def fresh_and_evaluated(wait_evaluate):
@@ -306,6 +310,8 @@ def train(
     epoch_fn, evaluate, (ts, em, eval_s, evaluated_at), compile_s = compile_fns(
       trainer, template, fresh_and_evaluated
     )
+    # The evaluation ran from evaluated_at - eval_s; the compiling ended at t0 + compile_s.
+    overlap_s = max(0.0, min(evaluated_at, t0 + compile_s) - (evaluated_at - eval_s))
   else:
     epoch_fn, evaluate, _, compile_s = compile_fns(trainer, template)
     ts = training.shard_batch(ts)
@@ -451,6 +457,7 @@ def train(
     host_s=host_s + time.perf_counter() - t0,
     setup_s=setup_s,
     backend_s=backend_s,
+    overlap_s=overlap_s,
   )
 
 

@@ -92,3 +92,20 @@ def mjx_trajectories(cuboid_env):
 def vstep(cuboid_env):
   """The vmapped, jitted control step, shared by tests that step a small batch of 4."""
   return jax.jit(jax.vmap(cuboid_env.step_task))
+
+
+@pytest.fixture(scope="session")
+def gail_two_seeds(tmp_path_factory):
+  """(run folder, run.train's result, logged lines) of the tiny two-seed GAIL run (3 epochs).
+
+  The suite's shared training run: test_training checks it, test_sharding compares a 4-device
+  run with it (computing it while that subprocess compiles), and the BC, resume and episode-limit
+  runs reuse its evaluation program through the compilation cache."""
+  from configs import tiny
+
+  from regrasp_mjx import run
+
+  out = tmp_path_factory.mktemp("gail")
+  logged = []
+  res = run.train(tiny("gail", seeds=2, epochs=3), out, progress=False, log=logged.append)
+  return out, res, logged

@@ -997,9 +997,10 @@ def test_teleoperated_demonstrations_train_bc(teleop_recording, tmp_path):
 
   from regrasp_mjx import run as train_run
 
-  # test_training's BC configuration; the demonstrations are constants of the program, so it
-  # compiles apart from test_bc_learns_from_demos.
-  cfg = tiny("bc", epochs=1, demos=str(teleop_recording["path"]))
+  # test_training's BC configuration (two seeds): the demonstrations are constants of BC's
+  # update, which compiles apart from test_bc_learns_from_demos's; the evaluation is the suite's
+  # shared program (conftest.gail_two_seeds), from the compilation cache.
+  cfg = tiny("bc", seeds=2, epochs=1, demos=str(teleop_recording["path"]))
   train_run.train(cfg, tmp_path, progress=False, log=lambda *_: None)
   with open(tmp_path / "metrics.csv") as f:
     rows = list(csv.DictReader(f))

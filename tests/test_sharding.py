@@ -1,15 +1,16 @@
 """The environment batch sharded over 4 (host CPU) devices trains like one device.
 
-Each run is a subprocess because the device count is fixed when jax starts
+The 4-device run is a subprocess because the device count is fixed when jax starts
 (XLA_FLAGS=--xla_force_host_platform_device_count=4). Same config, same seed, same total batch:
 metrics agree within float tolerance (the batch means are reduced across devices in another
-order). The configuration is test_training's two-seed GAIL run (``configs.tiny``), and the
-one-device process runs under the suite's own XLA_FLAGS and cache, so its programs are the ones
-that test compiles: one compilation for both (cold, 2-core CPU: 105 s here plus 68 s in that
-test's fixture with a configuration of its own, 122 s plus 24 s shared, 2026-12-17; 139 s plus
-26 s on a slower machine the next day).
+order). The one-device run is the suite's shared two-seed GAIL run (conftest.gail_two_seeds,
+``configs.tiny``), computed in this process while the subprocess compiles, so the comparison
+costs one compilation beyond what test_training needs anyway (cold, 2-core CPU: 124-161 s for
+this test when it ran both sides as subprocesses, 2026-12-22, and test_training's own run
+27-70 s more, its programs then loaded from the cache).
 """
 
+import csv
 import json
 import os
 import pathlib
@@ -33,13 +34,11 @@ print(json.dumps({"devices": len(jax.devices()), "rows": rows}))
 """
 
 
-def _start(tmp_path, n_devices):
+def _start(tmp_path, n_devices=4):
   # conftest set the suite's XLA_FLAGS (cmdline.xla_flags); JAX's cache keys hash them.
   env = dict(os.environ, JAX_PLATFORMS="cpu")
-  if n_devices > 1:
-    env["XLA_FLAGS"] = (
-      f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n_devices}"
-    )
+  force = f"--xla_force_host_platform_device_count={n_devices}"
+  env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {force}"
   out = tmp_path / f"run{n_devices}"
   tests = pathlib.Path(__file__).parent
   return subprocess.Popen(
@@ -57,13 +56,22 @@ def _result(proc):
   return json.loads(out.strip().splitlines()[-1])
 
 
-def test_four_devices_match_one(tmp_path):
-  # Both runs at once: each is mostly compilation, which a second core speeds up.
-  procs = [_start(tmp_path, 1), _start(tmp_path, 4)]
-  one, four = (_result(p) for p in procs)
-  assert one["devices"] == 1 and four["devices"] == 4
-  assert len(one["rows"]) == len(four["rows"]) == 4  # seeds 0 and 1, epochs 0 and 1
-  for a, b in zip(one["rows"], four["rows"], strict=True):
+def test_four_devices_match_one(tmp_path, request):
+  # The subprocess compiles the sharded programs while this process makes the one-device run
+  # (each is mostly compilation, which a second core speeds up).
+  proc = _start(tmp_path)
+  try:
+    out, _, _ = request.getfixturevalue("gail_two_seeds")
+  except BaseException:
+    proc.kill()
+    proc.communicate()
+    raise
+  four = _result(proc)
+  assert four["devices"] == 4
+  with open(out / "metrics.csv", newline="") as f:  # 3 epochs there, 1 here: the same programs
+    one = [r for r in csv.DictReader(f) if int(r["epoch"]) <= 1]
+  assert len(one) == len(four["rows"]) == 4  # seeds 0 and 1, epochs 0 and 1
+  for a, b in zip(one, four["rows"], strict=True):
     assert (a["seed"], a["epoch"]) == (b["seed"], b["epoch"])
     for k in ("env_steps", "episodes", "train/success_rate", "eval/success"):
       if a[k] or b[k]:

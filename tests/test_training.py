@@ -27,14 +27,6 @@ def _rows(path):
     return list(csv.DictReader(f))
 
 
-@pytest.fixture(scope="module")
-def gail_two_seeds(tmp_path_factory):
-  out = tmp_path_factory.mktemp("gail")
-  logged = []
-  res = run.train(tiny("gail", seeds=2, epochs=3), out, progress=False, log=logged.append)
-  return out, res, logged
-
-
 def test_gail_learns_and_seeds_differ(gail_two_seeds):
   out, res, logged = gail_two_seeds
   rows = _rows(out / "metrics.csv")
@@ -46,9 +38,11 @@ def test_gail_learns_and_seeds_differ(gail_two_seeds):
   s0 = [r["disc/d_policy"] for r in rows if r["seed"] == "0"]
   s1 = [r["disc/d_policy"] for r in rows if r["seed"] == "1"]
   assert s0 != s1, "two seeds gave the same run"
-  # The timed parts of run.train account for its wall time (each timed apart, none twice).
-  parts = res.setup_s + res.compile_s + res.train_s + res.eval_s + res.host_s
+  # The timed parts of run.train account for its wall time (each timed apart, and the epoch-0
+  # evaluation's overlap with compiling, which a busy machine can give, counted once).
+  parts = res.setup_s + res.compile_s + res.train_s + res.eval_s + res.host_s - res.overlap_s
   assert 0 < res.backend_s <= res.setup_s and 0.95 * res.wall_s <= parts <= res.wall_s, res
+  assert 0.0 <= res.overlap_s <= min(res.eval_s, res.compile_s), res
   for f in ("config.json", "curves.png", "policy.npz", "policy_seed1.npz"):
     assert (out / f).is_file(), f
   assert checkpoint.list_checkpoints(out / "checkpoints")
@@ -91,17 +85,20 @@ def test_demonstrations_of_another_environment_are_named(tmp_path):
 
 
 def test_bc_learns_from_demos(tmp_path):
-  cfg = tiny("bc", epochs=4)
-  trainer = training.make_trainer(cfg)
-  ts0 = training.jit_init(trainer)(training.seed_keys(cfg))
-  ev = jax.jit(training.over_seeds(trainer.evaluate, cfg.seeds))
-  keys = jax.random.split(jax.random.PRNGKey(5), 1)
-  before = float(ev(ts0, keys)["eval/success"][0])
+  # Two seeds, as gail_two_seeds: BC's evaluation is that run's program (the compilation cache
+  # serves it), and only BC's own small update compiles.
+  cfg = tiny("bc", seeds=2, epochs=4)
   res = run.train(cfg, tmp_path, progress=False, log=lambda *_: None)
+  rows = _rows(tmp_path / "metrics.csv")
+  # Epoch 0 is the untrained policy, evaluated on the same trials as every later epoch.
+  before = [float(r["eval/success"]) for r in rows if r["epoch"] == "0"]
   # BC sees [W_p, O_p, G_p, R_p] but the expert also watched the object's velocity, so
-  # imitation is imperfect; it must still beat the untrained policy clearly.
-  assert res.eval_success[0] >= before + 0.2, (before, res.eval_success)
-  assert float(_rows(tmp_path / "metrics.csv")[-1]["bc/loss"]) < np.log(3)
+  # imitation is imperfect; each seed must still beat its untrained policy clearly.
+  assert all(a >= b + 0.2 for a, b in zip(res.eval_success, before, strict=True)), (
+    before,
+    res.eval_success,
+  )
+  assert float(rows[-1]["bc/loss"]) < np.log(3)
 
 
 def test_ppo_improves_its_return(tmp_path):
