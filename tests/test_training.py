@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from configs import tiny
 
-from regrasp_mjx import checkpoint, cmdline, demos, io, run, training
+from regrasp_mjx import checkpoint, cmdline, demos, export, io, run, training
 from regrasp_mjx.config import EnvConfig, NetConfig, TrainConfig
 from regrasp_mjx.deploy.policy import load_policy
 
@@ -111,17 +111,24 @@ def test_ppo_improves_its_return(tmp_path):
 
 
 def test_ppo_gaussian_head_trains_and_exports(tmp_path):
+  # One compiled epoch (run.train's epoch program, not its evaluation: the head changes what is
+  # learnt and exported, and the run loop around it is the categorical head's, above).
   cfg = tiny("ppo", epochs=1, net=NetConfig(policy_head="gaussian"))
-  run.train(cfg, tmp_path, progress=False, log=lambda *_: None)
-  row = _rows(tmp_path / "metrics.csv")[-1]
+  trainer = training.make_trainer(cfg)
+  ts = training.jit_init(trainer)(training.seed_keys(cfg))
+  epoch = jax.jit(training.over_seeds(trainer.epoch, cfg.seeds, cfg.num_envs))
+  ts, m = jax.device_get(epoch(ts))
+  assert float(m["env_steps"][0]) == cfg.env_steps_per_epoch
   # Brax's entropy estimate of a tanh-Gaussian (it has no lower bound) is finite; the KL
   # estimate, (r - 1) - log r >= 0 per sample, is finite and above 0: the policy moved. (No upper
   # bound: this first epoch's last minibatch measured 7.8e5 here, against 0.04 for the
   # categorical head and 0.009 in the gaussian head's second epoch: the normalizer's early
   # statistics, BENCHMARKS.md "PPO's learning rate at large batches", the gaussian head.)
-  kl = float(row["ppo/approx_kl"])
-  assert np.isfinite(float(row["ppo/entropy"])) and np.isfinite(kl) and kl > 0.0, kl
-  pol = load_policy(tmp_path / "policy.npz")
+  kl = float(m["ppo/approx_kl"][0])
+  assert np.isfinite(float(m["ppo/entropy"][0])) and np.isfinite(kl) and kl > 0.0, kl
+  one = jax.tree.map(lambda x: x[0], ts)
+  path = export.export_policy(tmp_path / "policy.npz", cfg, one.policy_params, one.normalizer)
+  pol = load_policy(path)
   assert pol.act(np.zeros(4, np.float32)) in (0, 1, 2) and len(pol.metadata["actions"]) == 3
 
 
