@@ -7,7 +7,8 @@ order). The one-device run is the suite's shared two-seed GAIL run (conftest.gai
 ``configs.tiny``), computed in this process while the subprocess compiles, so the comparison
 costs one compilation beyond what test_training needs anyway (cold, 2-core CPU: 124-161 s for
 this test when it ran both sides as subprocesses, 2026-12-22, and test_training's own run
-27-70 s more, its programs then loaded from the cache).
+27-70 s more, its programs then loaded from the cache; 135 and 147 s for both in one, clean
+clones the same day).
 """
 
 import csv
