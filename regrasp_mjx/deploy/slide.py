@@ -345,6 +345,7 @@ def fit_log(
     i = model.identified_index()
     mu = None if i is None else float(model.mus[i])
     sse = max(float(model.sse()[i]), 0.0) if i is not None else None
+    rest = model.rest_mm(i) if i is not None else None
     out.append(
       {
         "trial": int(trial) if trial.isdigit() else trial,
@@ -354,9 +355,9 @@ def fit_log(
         "sliding": float(model.mus_slide[i]) if i is not None else None,
         "breakaway_rad": math.atan(mu) if mu is not None else None,
         "lower_bound": model.lower_bound(),
-        "rest_mm": model.rest_mm(i) if i is not None else None,
+        "rest_mm": rest,
         "rms_mm": math.sqrt(sse / model.n) if sse is not None else None,
-        "direction": (1.0 if last > model.rest_mm(i) else -1.0) if i is not None else None,
+        "direction": (1.0 if last > rest else -1.0) if rest is not None else None,
         "sse_mm2": sse,
       }
     )
