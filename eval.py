@@ -79,6 +79,14 @@ def parse(argv=None) -> argparse.Namespace:
   p.add_argument("--grip-latency", nargs="*", type=float, default=[0.0], help="grip latencies s")
   p.add_argument("--obs-noise", nargs="*", type=float, default=[0.0], help="obs noise std mm")
   p.add_argument("--obs-delay", nargs="*", type=int, default=[0], help="obs delays in steps")
+  p.add_argument(
+    "--static-friction-ratio",
+    nargs="*",
+    type=float,
+    default=[1.0],
+    help="static over sliding friction, each in [1, 3] (--friction is the sliding one; default 1: "
+    "MuJoCo's one coefficient)",
+  )
   p.add_argument("--obs-velocities", action="store_true", help="6-D observations (with velocities)")
   p.add_argument(
     "--success-after-grip",
@@ -158,6 +166,7 @@ def build(args: argparse.Namespace) -> tuple[Any, Any]:
     grip_latency_s=tuple(args.grip_latency),
     obs_noise_mm=tuple(args.obs_noise),
     obs_delay_steps=tuple(args.obs_delay),
+    static_friction_ratio=tuple(args.static_friction_ratio),
     success_after_grip=args.success_after_grip,
   )
   for spec in args.policies:

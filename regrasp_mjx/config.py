@@ -83,6 +83,12 @@ class EnvConfig:
   """Uniform range of the object-palm friction coefficient; None: the object's nominal 0.3."""
   mass_range_g: tuple[float, float] | None = None
   """Uniform range of the object's mass in g (inertia scales with it); None: nominal mass."""
+  static_friction_ratio_range: tuple[float, float] | None = None
+  """Uniform range of the object's static over sliding friction, each in [1, 3], drawn per
+  episode; the friction above is the sliding one. The object sticks with the static friction
+  until it moves faster than ``mdp.SLIP_MM_S`` and slides with the sliding one until it slows
+  below ``mdp.STICK_MM_S`` (MuJoCo's contact has one coefficient, so it is switched per physics
+  step). None: MuJoCo's one coefficient, and no switch in the compiled step."""
   success_after_grip: bool = False
   """False (paper): an episode ends with success when the grip is commanded. True: the fingers
   close, the object settles for settle_steps, and success means it is still within the grip
@@ -144,6 +150,12 @@ class EnvConfig:
       lo, hi = self.mass_range_g
       if not 0 < lo <= hi <= 5000:
         raise ValueError(f"mass_range_g must satisfy 0 < lo <= hi <= 5000 g, got {lo}, {hi}")
+    if self.static_friction_ratio_range is not None:
+      lo, hi = self.static_friction_ratio_range
+      if not 1 <= lo <= hi <= 3:
+        raise ValueError(
+          f"static_friction_ratio_range must satisfy 1 <= lo <= hi <= 3, got {lo}, {hi}"
+        )
     for name in ("settle_steps", "obs_delay_steps", "solver_iterations", "ls_iterations"):
       if getattr(self, name) < 0:
         raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -198,6 +210,11 @@ class EnvConfig:
     return self.friction_range or (mu, mu)
 
   @property
+  def static_ratio_bounds(self) -> tuple[float, float]:
+    """The static-over-sliding friction range in force, (1, 1) when none is set."""
+    return self.static_friction_ratio_range or (1.0, 1.0)
+
+  @property
   def mass_bounds_g(self) -> tuple[float, float]:
     """The mass range in force, the nominal mass when none is set."""
     m = assets.OBJECTS[self.object].mass_g
@@ -214,7 +231,7 @@ class EnvConfig:
     if unknown:
       raise ValueError(f"unknown EnvConfig fields: {sorted(unknown)}")
     d = dict(d)
-    for k in ("friction_range", "mass_range_g"):
+    for k in ("friction_range", "mass_range_g", "static_friction_ratio_range"):
       if d.get(k) is not None:
         d[k] = tuple(d[k])
     return cls(**d)

@@ -36,6 +36,11 @@ class TaskState:
   """Object-palm friction coefficient, []."""
   mass_g: jax.Array
   """Object mass in g, []."""
+  static_ratio: jax.Array | None
+  """Static over sliding friction, []; None without ``static_friction_ratio_range`` (MuJoCo's
+  one coefficient: the state and the program are those of before the option)."""
+  sticking: jax.Array | None
+  """The object sticks (static friction) in the next physics step, [] bool; None likewise."""
   wrist_target: jax.Array
   """The wrist servo's target in rad, []."""
   step: jax.Array
@@ -155,6 +160,13 @@ class RegraspEnv(Env):
     if mass_g is None:
       lo, hi = cfg.mass_bounds_g
       mass_g = jax.random.uniform(k_m, (), minval=lo, maxval=hi)
+    static_ratio = sticking = None
+    if cfg.static_friction_ratio_range is not None:
+      lo, hi = cfg.static_friction_ratio_range
+      # Its own key: the other draws stay those of a config without the range.
+      u = jax.random.uniform(jax.random.fold_in(rng, 5), ())
+      static_ratio = jnp.float32(lo) + (hi - lo) * u
+      sticking = jnp.ones((), bool)
     data = self._data0.replace(
       qpos=jnp.asarray(self.mj_model.qpos0, dtype=jnp.float32),
       qvel=jnp.zeros(self.mj_model.nv),
@@ -168,6 +180,8 @@ class RegraspEnv(Env):
       goal_mm=jnp.asarray(goal_mm, jnp.float32),
       friction=jnp.asarray(friction, jnp.float32),
       mass_g=jnp.asarray(mass_g, jnp.float32),
+      static_ratio=static_ratio,
+      sticking=sticking,
       wrist_target=zero,
       step=jnp.zeros((), jnp.int32),
       gripped=jnp.zeros((), bool),
@@ -201,8 +215,14 @@ class RegraspEnv(Env):
       fault = jax.random.uniform(jax.random.fold_in(task.key, 1)) < cfg.fault_nan_rate
       nan = lambda x: jnp.where(fault, jnp.nan, x)  # noqa: E731
       data = data.replace(qpos=nan(data.qpos), qvel=nan(data.qvel))
+    sticking = task.sticking
     with jax.named_scope("physics"):  # bench/profile_epoch.py attributes device time by scope
-      data = jax.lax.fori_loop(0, cfg.n_substeps, lambda _, d: mjx.step(mx, d), data)
+      if cfg.static_friction_ratio_range is None:  # static: one coefficient, no switch
+        data = jax.lax.fori_loop(0, cfg.n_substeps, lambda _, d: mjx.step(mx, d), data)
+      else:
+        data, sticking = jax.lax.fori_loop(
+          0, cfg.n_substeps, lambda _, c: self._stick_slip_substep(mx, task, *c), (data, sticking)
+        )
 
     finite = jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all()
     key, k_noise = jax.random.split(task.key)
@@ -230,6 +250,7 @@ class RegraspEnv(Env):
       gripped=out.gripped,
       grip_steps=out.grip_steps,
       grip_pos_mm=grip_pos,
+      sticking=sticking,
       meas=jnp.where(finite, meas, 0.0),
       key=key,
     )
@@ -253,6 +274,16 @@ class RegraspEnv(Env):
       "reward/shaping": jnp.where(finite, out.shaping, 0.0),
     }
     return task, reward, done.astype(jnp.float32), metrics
+
+  def _stick_slip_substep(self, mx: mjx.Model, task: TaskState, data: mjx.Data, sticking):
+    """One physics step with the object's friction of this step: the static one while it
+    sticks, the sliding one from its breakaway until it sticks again (``mdp.stick_or_slip``,
+    from the velocity before the step, as the simulated robot does)."""
+    sticking = mdp.stick_or_slip(sticking, data.qvel[self.ids.object_y_dof] * 1000.0, jnp)
+    mu = task.friction * jnp.where(sticking, task.static_ratio, 1.0)
+    geoms = jnp.array(self.ids.object_geoms)
+    mx = mx.replace(geom_friction=mx.geom_friction.at[geoms, 0].set(mu))
+    return mjx.step(mx, data), sticking
 
   def _measure(self, data: mjx.Data, key: jax.Array) -> jax.Array:
     """[W_p, O_p, O_v, W_v] as a sensor would report them, with the configured noise."""

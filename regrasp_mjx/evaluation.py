@@ -1,7 +1,7 @@
 """Evaluation sweeps: policies and the scripted expert over objects x friction x mass x trials.
 
 A sweep runs every cell of one object and one static environment setting (grip latency,
-observation noise, observation delay: static ``EnvConfig`` fields that change the compiled
+observation noise, observation delay, static over sliding friction: static ``EnvConfig`` fields that change the compiled
 program) in ONE jitted program, vmapped over (policy, friction, mass, trial); friction, mass,
 goal and the noise key are traced inputs, so every grid of the same shape reuses the program.
 ``Evaluator`` caches the compiled programs per (env config, batch shape, policy parameter
@@ -147,6 +147,9 @@ class Grid:
   """Std of the observed object position's noise in mm (static)."""
   obs_delay_steps: tuple[int, ...] = (0,)
   """Observation delays in control steps (static)."""
+  static_friction_ratio: tuple[float, ...] = (1.0,)
+  """The object's static over sliding friction, each in [1, 3] (static; the friction axis is the
+  sliding one; 1: MuJoCo's one coefficient, EnvConfig.static_friction_ratio_range)."""
   success_after_grip: bool = False
   """Report the settled success (after the grip closed) as "success" instead of the paper's."""
 
@@ -181,8 +184,12 @@ class Grid:
       raise ValueError(f"obs delay values must be integers >= 0, got {list(self.obs_delay_steps)}")
     if len(set(self.obs_delay_steps)) != len(self.obs_delay_steps):
       raise ValueError(f"obs delay axis has repeated values: {list(self.obs_delay_steps)}")
+    ratio = _floats(self.static_friction_ratio, "static friction ratio", "", positive=True)
+    if not all(1 <= r <= 3 for r in ratio):
+      raise ValueError(f"static friction ratio values must be in [1, 3], got {list(ratio)}")
     object.__setattr__(self, "friction", fr)
     object.__setattr__(self, "mass_g", ms)
+    object.__setattr__(self, "static_friction_ratio", ratio)
     object.__setattr__(self, "grip_latency_s", lat)
     object.__setattr__(self, "obs_noise_mm", noise)
     object.__setattr__(self, "obs_delay_steps", tuple(int(d) for d in self.obs_delay_steps))
@@ -195,11 +202,10 @@ class Grid:
 
   @property
   def settings(self) -> list[dict[str, Any]]:
-    """The static settings (grip latency x obs noise x obs delay), one program per object each."""
-    return [
-      {"grip_latency_s": a, "obs_noise_mm": b, "obs_delay_steps": c}
-      for a, b, c in itertools.product(self.grip_latency_s, self.obs_noise_mm, self.obs_delay_steps)
-    ]
+    """The static settings (grip latency x obs noise x obs delay x static friction ratio), one
+    program per object each; keys ``SETTING_FIELDS``."""
+    axes = [getattr(self, k) for k in SETTING_FIELDS]
+    return [dict(zip(SETTING_FIELDS, v, strict=True)) for v in itertools.product(*axes)]
 
   @property
   def cells_per_object(self) -> int:
@@ -498,6 +504,9 @@ class RolloutOutput(NamedTuple):
 
 def _internal_config(base: EnvConfig, object_name: str, setting: dict[str, Any]) -> EnvConfig:
   """The env the sweep runs: settle after the grip, with settle_steps more room to do it."""
+  setting = dict(setting)
+  r = setting.pop("static_friction_ratio", 1.0)
+  setting["static_friction_ratio_range"] = None if r == 1 else (r, r)
   return dataclasses.replace(
     base,
     object=object_name,
@@ -698,6 +707,7 @@ RESULT_FIELDS: dict[str, type] = {
   "grip_latency_s": float,
   "obs_noise_mm": float,
   "obs_delay_steps": int,
+  "static_friction_ratio": float,
   "criterion": str,
   "trials": int,
   "successes": int,
@@ -714,6 +724,10 @@ RESULT_FIELDS: dict[str, type] = {
   "paper_reference": float,
 }
 """One record per policy x cell x static setting, in CSV column order."""
+SETTING_FIELDS = ("grip_latency_s", "obs_noise_mm", "obs_delay_steps", "static_friction_ratio")
+"""A static setting's keys: SweepGrid's axes of that name, and the records' columns."""
+READ_DEFAULTS = {"static_friction_ratio": 1.0}
+"""Columns that results files written before them lack, and what those files meant."""
 OPTIONAL_FIELDS = ("time_to_goal_s", "overshoot_mm", "paper_reference")
 """Fields that are None where undefined (no success, no grip, no published value)."""
 
@@ -779,6 +793,7 @@ def cell_records(run: ObjectRun, grid: Grid, policies: Sequence[Policy]) -> list
             "grip_latency_s": float(run.setting["grip_latency_s"]),
             "obs_noise_mm": float(run.setting["obs_noise_mm"]),
             "obs_delay_steps": int(run.setting["obs_delay_steps"]),
+            "static_friction_ratio": float(run.setting["static_friction_ratio"]),
             "criterion": grid.criterion,
             "trials": n,
             "successes": wins,
@@ -1134,10 +1149,12 @@ def _merge(obj, setting, policies, trials, vk, parts, ctrl_dt) -> ObjectRun:
 
 
 def _setting_label(setting: dict[str, Any]) -> str:
-  return (
+  label = (
     f"grip latency {setting['grip_latency_s']:g} s, obs noise {setting['obs_noise_mm']:g} mm, "
     f"obs delay {setting['obs_delay_steps']} steps"
   )
+  r = setting.get("static_friction_ratio", 1.0)
+  return label if r == 1 else f"{label}, static friction {r:g} x sliding"
 
 
 # ------------------------------------------------------------------------------- records I/O
@@ -1188,6 +1205,7 @@ def load_results(path: str | pathlib.Path) -> list[dict[str, Any]]:
     raise ValueError(f"{path}: records must be a list of objects")
   out = []
   for i, r in enumerate(rows):
+    r = {**READ_DEFAULTS, **r}
     missing = [k for k in RESULT_FIELDS if k not in r]
     if missing:
       raise ValueError(f"{path}: record {i} lacks {', '.join(missing)}")
@@ -1233,7 +1251,7 @@ def criterion_text(grid: Grid, env: EnvConfig) -> str:
 
 
 def _setting_key(r: dict) -> tuple:
-  return (r["grip_latency_s"], r["obs_noise_mm"], r["obs_delay_steps"])
+  return tuple(r[k] for k in SETTING_FIELDS)
 
 
 def format_table(records: list[dict], metric: str = "success") -> str:
@@ -1256,7 +1274,7 @@ def format_table(records: list[dict], metric: str = "success") -> str:
 
     row = functools.partial(_table_row, label_w=label_w, per_group=len(frictions))
     group_w = width * len(frictions)
-    setting = dict(zip(("grip_latency_s", "obs_noise_mm", "obs_delay_steps"), st, strict=True))
+    setting = dict(zip(SETTING_FIELDS, st, strict=True))
     lines = [
       f"{title}; {_setting_label(setting)}",
       " " * (label_w + 7) + "".join(" |" + f"  {o}".ljust(group_w) for o in objects),
@@ -1347,15 +1365,13 @@ def plot_heatmaps(result: SweepResult, out_dir: str | pathlib.Path) -> list[path
       r["object"],
       r["friction"],
       r["mass_g"],
-      r["grip_latency_s"],
-      r["obs_noise_mm"],
-      r["obs_delay_steps"],
+      *_setting_key(r),
     ): r
     for r in result.records
   }
 
   def values(pol: str, obj: str, st: dict) -> np.ndarray:
-    key = (st["grip_latency_s"], st["obs_noise_mm"], st["obs_delay_steps"])
+    key = _setting_key(st)
     return np.array(
       [[cell[(pol, obj, mu, m, *key)]["success"] for mu in g.friction] for m in g.mass_g]
     )

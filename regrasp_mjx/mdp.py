@@ -25,6 +25,15 @@ ACTION_SIGNS = np.array([0.0, 1.0, -1.0], dtype=np.float32)
 # closed lies below the palm so that the 8 N force limit, not a position, sets the clamp.
 FINGER_OPEN = 0.0
 FINGER_CLOSED = -0.05
+# Static above sliding friction (EnvConfig.static_friction_ratio_range, simrobot's
+# --static-friction-ratio): MuJoCo's contact has one Coulomb coefficient, so the object's is
+# switched per physics step between the static one (sticking) and the sliding one.
+SLIP_MM_S = 1.0
+"""A sticking object faster than this along the rail has broken away and slides against the
+sliding friction (resting on a tilted palm, the soft contact lets it creep at 0.01-0.05 mm/s)."""
+STICK_MM_S = 0.2
+"""A sliding object slower than this sticks again: below ``SLIP_MM_S``, so the two do not
+chatter."""
 
 
 def configured_model(cfg: EnvConfig, ls_iterations: int):
@@ -195,6 +204,13 @@ class PhysicsParams(NamedTuple):
   body_subtreemass: Any
   body_invweight0: Any
   dof_invweight0: Any
+
+
+def stick_or_slip(sticking, obj_vel_mm_s, xp: Any = np):
+  """Whether the object sticks in the next physics step: a sticking one until it moves faster
+  than ``SLIP_MM_S``, a sliding one from when it slows below ``STICK_MM_S``."""
+  v = xp.abs(obj_vel_mm_s)
+  return xp.where(sticking, v <= SLIP_MM_S, v < STICK_MM_S)
 
 
 def base_params(m) -> PhysicsParams:

@@ -56,6 +56,10 @@ class RegraspSim:
     self.friction = float(rng.uniform(lo, hi) if friction is None else friction)
     lo, hi = cfg.mass_bounds_g
     self.mass_g = float(rng.uniform(lo, hi) if mass_g is None else mass_g)
+    lo, hi = cfg.static_ratio_bounds
+    # Drawn only from a range, so that without one the other draws stay as they were.
+    self.static_ratio = float(rng.uniform(lo, hi)) if hi > lo else float(lo)
+    self.sticking = True
     params = mdp.randomize(self._base, self.ids, self.friction, self.mass_g, np)
     for name, value in params._asdict().items():
       getattr(self.m, name)[:] = value
@@ -114,7 +118,14 @@ class RegraspSim:
       self.wrist_target = float(mdp.apply_action(self.wrist_target, int(action), cfg))
     d.ctrl[ids.wrist_act] = self.wrist_target
     d.ctrl[ids.finger_act] = float(mdp.finger_target(self.gripped, self.grip_steps, cfg))
-    mujoco.mj_step(m, d, nstep=cfg.n_substeps)
+    if cfg.static_friction_ratio_range is None:
+      mujoco.mj_step(m, d, nstep=cfg.n_substeps)
+    else:  # one substep at a time: the object's friction is the static or the sliding one
+      geoms = list(ids.object_geoms)
+      for _ in range(cfg.n_substeps):
+        self.sticking = bool(mdp.stick_or_slip(self.sticking, self.object_vel_mm_s))
+        m.geom_friction[geoms, 0] = self.friction * (self.static_ratio if self.sticking else 1.0)
+        mujoco.mj_step(m, d)
     finite = bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all())
     self._meas = self._meas[1:] + [self._measure()]
     obj_mm = self.object_mm if finite else 0.0

@@ -154,6 +154,19 @@ def test_results_round_trip_through_json_and_csv(swept, tmp_path):
   bad.write_text(json.dumps({"records": [{"policy": "x"}]}))
   with pytest.raises(ValueError, match="lacks algo"):
     ev.load_results(bad)
+  # A file from before the static friction axis meant MuJoCo's one coefficient, ratio 1.
+  old = [{k: v for k, v in r.items() if k != "static_friction_ratio"} for r in swept.records]
+  ev.write_json(tmp_path / "old.json", old, {})
+  assert ev.load_results(tmp_path / "old.json") == swept.records
+
+
+def test_static_friction_axis_maps_to_the_envs_range():
+  setting = ev.Grid(friction=(0.3,), mass_g=(150,), static_friction_ratio=(1.0, 1.25)).settings
+  assert [s["static_friction_ratio"] for s in setting] == [1.0, 1.25]
+  ranges = [
+    ev._internal_config(EnvConfig(), "cuboid", s).static_friction_ratio_range for s in setting
+  ]
+  assert ranges == [None, (1.25, 1.25)]  # 1: the program without the switch
 
 
 def test_bad_grids_rejected_by_the_cli():
@@ -161,6 +174,10 @@ def test_bad_grids_rejected_by_the_cli():
   cases = {
     "empty friction axis": (["--friction"], {}),
     "mass values must be finite and > 0 g, got -5.0": (["--mass", "-5"], {}),
+    "static friction ratio values must be in [1, 3], got [0.5]": (
+      ["--static-friction-ratio", "0.5"],
+      {},
+    ),
     "unknown object 'anvil'": (["--objects", "cuboid", "anvil"], {}),
     "no such run folder, checkpoint or policy file": (["no/such/run"], {}),
     "--video needs an OpenGL backend": (["--video", "1", "--objects", "cuboid"], no_gl),

@@ -96,3 +96,91 @@ def test_normal_force_follows_mass_times_g_cos_theta():
     mujoco.mj_contactForce(sim.m, sim.d, i, f)
     normal += f[0]
   assert normal == pytest.approx(0.2 * G * np.cos(sim.wrist_rad), rel=0.02)
+
+
+# Static above sliding friction (EnvConfig.static_friction_ratio_range): sliding friction 0.3,
+# static 1.25 x (0.375). The wrist tilts from level at the policy's 0.01 rad per step to tan(theta)
+# = 0.34 and holds: the object sticks (with one coefficient, ratio 1, it slides). Tilted past
+# atan(0.375) it breaks away and accelerates against the sliding friction, g (sin(theta) - 0.3
+# cos(theta)), fitted over the hold. (Set to the angle at once instead, the contact's jolt moves
+# the object past SLIP_MM_S on the first step, and it breaks away.)
+STICK_SLIP_MU = 0.3
+# Measured in MJX and the C twin alike (to 1e-5): 0.467 against 0.482 m/s^2 at tan(theta) 0.34
+# with ratio 1 (a small drive, so 3.2 % low), 1.293 against 1.300 past the breakaway.
+STICK_SLIP_ACCEL_ABS = 0.02
+STICK_SLIP_CASES = {  # name: (tilt steps of 0.01 rad, static ratio)
+  "between_1.25": (33, 1.25),
+  "between_1": (33, 1.0),
+  "above_1.25": (41, 1.25),
+}
+
+
+def _check_stick_slip(name, ramp, ys, ws, creep_mm):
+  if name == "between_1.25":
+    assert np.abs(ys).max() < creep_mm, f"{name}: crept {np.abs(ys).max():.3f} mm while sticking"
+    return
+  assert np.abs(ys).max() > 50.0, f"{name}: slid only {np.abs(ys).max():.1f} mm"
+  t = np.arange(STEPS - ramp) * 0.02
+  a, a_ref = _fit_acceleration(t, ys[ramp:], ws[ramp:], STICK_SLIP_MU)
+  assert a == pytest.approx(a_ref, rel=ACCEL_REL, abs=STICK_SLIP_ACCEL_ABS), (
+    f"{name}: a {a:.3f} vs {a_ref:.3f}"
+  )
+
+
+def test_mjx_static_above_sliding_friction():
+  import jax
+  import jax.numpy as jnp
+
+  from regrasp_mjx.env import RegraspEnv
+
+  env = RegraspEnv(EnvConfig(static_friction_ratio_range=(1.0, 3.0)))
+  ramps, ratios = zip(*STICK_SLIP_CASES.values(), strict=True)
+  actions = jnp.array([[1] * n + [0] * (STEPS - n) for n in ramps], jnp.int32)
+
+  def play(acts, ratio, key):
+    task = env.reset_task(key, friction=STICK_SLIP_MU, mass_g=156.0, goal_mm=FAR_MM)
+    task = task.replace(static_ratio=ratio)
+
+    def body(t, a):
+      t, *_ = env.step_task(t, a)
+      return t, (env.object_mm(t), env.wrist_rad(t), t.sticking)
+
+    return jax.lax.scan(body, task, acts)[1]
+
+  ys, ws, sticking = jax.jit(jax.vmap(play, in_axes=(0, 0, None)))(
+    actions, jnp.array(ratios, jnp.float32), jax.random.PRNGKey(0)
+  )
+  for i, (name, (ramp, _)) in enumerate(STICK_SLIP_CASES.items()):
+    _check_stick_slip(name, ramp, np.asarray(ys[i]), np.asarray(ws[i]), CREEP_MJX_MM)
+  assert bool(sticking[0].all()), "the held object left the sticking state"
+  assert not bool(sticking[2, -1]), "the sliding object is still in the sticking state"
+
+
+def test_c_twin_static_above_sliding_friction():
+  cfg = EnvConfig(friction_range=(STICK_SLIP_MU,) * 2, static_friction_ratio_range=(1.0, 3.0))
+  sim = RegraspSim(cfg)
+  for name, (ramp, ratio) in STICK_SLIP_CASES.items():
+    sim.reset(goal_mm=FAR_MM)
+    sim.static_ratio = ratio
+    ys, ws = [], []
+    for i in range(STEPS):
+      sim.step(1 if i < ramp else 0)
+      ys.append(sim.object_mm)
+      ws.append(sim.wrist_rad)
+    _check_stick_slip(name, ramp, np.array(ys), np.array(ws), CREEP_C_MM)
+    assert sim.sticking == (name == "between_1.25"), f"{name}: sticking {sim.sticking}"
+
+
+def test_static_friction_ratio_is_drawn_per_episode_and_checked():
+  sim = RegraspSim(EnvConfig(static_friction_ratio_range=(1.1, 1.5)), seed=3)
+  draws = []
+  for _ in range(20):
+    sim.reset()
+    draws.append(sim.static_ratio)
+  assert 1.1 <= min(draws) < max(draws) <= 1.5
+  # Without a range the twin's draws are those of before the option (goals, frictions).
+  a, b = RegraspSim(EnvConfig(), seed=3), RegraspSim(EnvConfig(), seed=3)
+  assert a.goal_mm == b.goal_mm and a.static_ratio == 1.0
+  for bad in ((0.9, 1.2), (1.5, 1.2), (1.0, 3.5)):
+    with pytest.raises(ValueError, match="static_friction_ratio_range must satisfy"):
+      EnvConfig(static_friction_ratio_range=bad)

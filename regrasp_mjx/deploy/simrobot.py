@@ -163,13 +163,11 @@ class SimRobotConfig:
     )
 
 
-SLIP_MM_S = 1.0
+SLIP_MM_S = mdp.SLIP_MM_S
 """With ``static_friction_ratio`` > 1: a stuck object faster than this along the rail has
-broken away, and slides against the sliding friction (resting on a tilted palm, the soft
-contact lets it creep at 0.01-0.05 mm/s)."""
-STICK_MM_S = 0.2
-"""A sliding object slower than this sticks again (static friction): below ``SLIP_MM_S``, so
-the two do not chatter."""
+broken away (the training environment's switch, ``mdp.stick_or_slip``)."""
+STICK_MM_S = mdp.STICK_MM_S
+"""A sliding object slower than this sticks again."""
 EXPOSURE_STEP_MM = 0.5
 """Travel between the instants an exposure is rendered at (0.7 px on the default camera,
 under its 0.9 px optical blur)."""
@@ -459,11 +457,9 @@ class SimRobot:
     """Sets the object's friction for the next substep: the static one while it sticks, the
     sliding one from its breakaway (faster than ``SLIP_MM_S``) until it sticks again (slower
     than ``STICK_MM_S``)."""
-    v = abs(self.sim.object_vel_mm_s)
-    if self._sticking and v > SLIP_MM_S:
-      self._set_friction(False)
-    elif not self._sticking and v < STICK_MM_S:
-      self._set_friction(True)
+    sticking = bool(mdp.stick_or_slip(self._sticking, self.sim.object_vel_mm_s))
+    if sticking != self._sticking:
+      self._set_friction(sticking)
 
   def _set_friction(self, sticking: bool) -> None:
     sim = self.sim
