@@ -59,10 +59,14 @@ def parse(argv=None):
   p.add_argument("--cache", type=pathlib.Path, default=DEFAULT_CACHE, help="JAX compilation cache")
   p.add_argument(
     "--xla-autotune",
-    action="store_true",
-    help="let XLA autotune GPU kernels and fuse GEMMs with Triton (its own default): compiles "
-    "longer, may run a few percent faster; off, XLA_FLAGS gets cmdline.FAST_COMPILE_FLAGS (and "
-    "always cmdline.CPU_FLAGS)",
+    nargs="?",
+    const="on",
+    default="auto",
+    choices=cmdline.AUTOTUNE_CHOICES,
+    help="on: let XLA autotune GPU kernels and fuse GEMMs with Triton (its own default), which "
+    "compiles 3-4 s longer and runs large batches faster; off: XLA_FLAGS gets "
+    "cmdline.FAST_COMPILE_FLAGS (always cmdline.CPU_FLAGS); auto (default): on from "
+    f"{cmdline.AUTOTUNE_MIN_BATCH:,} environments (seeds x num_envs); a bare --xla-autotune is on",
   )
   cli.add_config_flags(p, skip={"algo", "preset"})
   return p.parse_args(argv)
@@ -139,7 +143,13 @@ def main(argv=None) -> int:
     print(f"error: {e}", file=sys.stderr)
     return 2
 
-  cmdline.start_jax(args.cache, args.xla_autotune)  # the CUDA context starts during the imports
+  tuned = cmdline.autotune(args.xla_autotune, cfg.seeds * cfg.num_envs)
+  if tuned and args.xla_autotune == "auto":
+    print(
+      f"XLA autotuning on for {cfg.seeds * cfg.num_envs:,} environments (auto from "
+      f"{cmdline.AUTOTUNE_MIN_BATCH:,} on a GPU; --xla-autotune off compiles faster)"
+    )
+  cmdline.start_jax(args.cache, tuned)  # the CUDA context starts during the imports
   import jax
 
   from regrasp_mjx import run

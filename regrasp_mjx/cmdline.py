@@ -123,6 +123,24 @@ FAST_COMPILE_FLAGS = ("--xla_gpu_enable_triton_gemm=false", "--xla_gpu_autotune_
 fusions and no autotuning of kernels (H200: 23-27 s -> 16-23 s; BENCHMARKS.md). The CPU
 ignores them."""
 
+AUTOTUNE_CHOICES = ("auto", "on", "off")
+"""train.py's ``--xla-autotune`` values (a bare ``--xla-autotune`` is ``on``)."""
+AUTOTUNE_MIN_BATCH = 16_384
+"""From this many environments (seeds x num_envs) ``--xla-autotune auto`` keeps XLA's GPU
+autotuning and Triton GEMMs. They cost 3.4-4.0 s more compiling and, on an H100, made PPO's epochs
+13% faster at 16,384 environments and 20% at 65,536; at the gpu preset's 4,096 they gave 1.5-4.7%
+(H200), less than the compile they cost in a run to 0.95 (BENCHMARKS.md "XLA's autotuning at
+large batches")."""
+
+
+def autotune(choice: str, batch: int) -> bool:
+  """Whether a run of ``batch`` environments (seeds x num_envs) compiles with XLA's autotuning
+  under ``--xla-autotune choice`` (``AUTOTUNE_CHOICES``)."""
+  if choice not in AUTOTUNE_CHOICES:
+    raise ValueError(f"--xla-autotune {choice}: expected one of {', '.join(AUTOTUNE_CHOICES)}")
+  return choice == "on" or (choice == "auto" and batch >= AUTOTUNE_MIN_BATCH)
+
+
 CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=-reduce",)
 """XLA:CPU flags for the physics' run time: no YNNPACK fusions of reductions. XLA:CPU makes
 YNNPACK kernels of MJX's small per-environment reductions (the solver's ``[n, 14, 3] -> [n, 3]``

@@ -108,6 +108,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (train + ["--resume", str(d / "run")], "run/config.json: not a valid run config"),
     (train + ["--env.fault-nan-rate", "2"], "fault_nan_rate must be in [0, 1], got 2.0"),
     (train + ["--algo", "dqn"], "invalid choice: 'dqn'"),
+    (train + ["--xla-autotune", "always"], "invalid choice: 'always'"),
     (train + ["--frobnicate"], "unrecognized arguments: --frobnicate"),
     # eval.py (test_eval covers unknown objects, bad masses and missing paths; each process
     # imports jax before it checks a policy, so the list is short)
@@ -323,6 +324,25 @@ def test_xla_flags_keep_the_users_flags():
     "--xla_gpu_enable_triton_gemm=false",
   ]
   assert not cmdline.cpu_flags_set(env)
+
+
+def test_xla_autotune_auto_turns_on_at_large_batches():
+  """``--xla-autotune`` defaults to auto: XLA's autotuning from ``AUTOTUNE_MIN_BATCH``
+  environments (seeds x num_envs) on; a bare flag is on."""
+  import train
+  from regrasp_mjx import cmdline
+
+  n = cmdline.AUTOTUNE_MIN_BATCH
+  assert not cmdline.autotune("auto", n - 1) and cmdline.autotune("auto", n)
+  assert cmdline.autotune("on", 1) and not cmdline.autotune("off", 10 * n)
+  with pytest.raises(ValueError, match="expected one of auto, on, off"):
+    cmdline.autotune("yes", n)
+  assert train.parse([]).xla_autotune == "auto"
+  assert train.parse(["--xla-autotune"]).xla_autotune == "on"
+  assert train.parse(["--xla-autotune", "off", "--algo", "ppo"]).xla_autotune == "off"
+  args = train.parse(["--preset", "gpu", "--seeds", "4"])
+  cfg = train.build_config(args)
+  assert cmdline.autotune(args.xla_autotune, cfg.seeds * cfg.num_envs)  # 4 x 4,096
 
 
 def test_xla_flags_leave_a_running_backend_alone(monkeypatch):

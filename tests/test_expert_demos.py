@@ -80,7 +80,9 @@ def test_shipped_demos_are_what_the_documented_command_records(name, velocities)
   d = demos.load(assets.PROJECT_ROOT / "demos" / name)
   assert d.n_episodes == 6 and d.success.all() and d.obs_dim == cfg.obs_size
   assert (d.goal_mm > 0).any() and (d.goal_mm < 0).any()
-  assert d.metadata["env"] == cfg.to_dict()
+  # Every field the file records matches; one added since (static_friction_ratio_range) takes
+  # its default, which is the environment the file was recorded in.
+  assert EnvConfig.from_dict(d.metadata["env"]) == cfg
   assert demos.env_differences(d, cfg) == []
   again = demos.record_expert(cfg, episodes=6, seed=0)
   np.testing.assert_array_equal(again.episode_lengths, d.episode_lengths)
