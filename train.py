@@ -143,10 +143,11 @@ def main(argv=None) -> int:
     print(f"error: {e}", file=sys.stderr)
     return 2
 
-  tuned = cmdline.autotune(args.xla_autotune, cfg.seeds * cfg.num_envs)
+  batch = cfg.seeds * cfg.num_envs
+  tuned = cmdline.autotune(args.xla_autotune, batch)
   if tuned and args.xla_autotune == "auto":
     print(
-      f"XLA autotuning on for {cfg.seeds * cfg.num_envs:,} environments (auto from "
+      f"XLA autotuning on for {batch:,} environments (auto from "
       f"{cmdline.AUTOTUNE_MIN_BATCH:,} on a GPU; --xla-autotune off compiles faster)"
     )
   cmdline.start_jax(args.cache, tuned)  # the CUDA context starts during the imports

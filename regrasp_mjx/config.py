@@ -214,6 +214,11 @@ class EnvConfig:
     """The static-over-sliding friction range in force, (1, 1) when none is set."""
     return self.static_friction_ratio_range or (1.0, 1.0)
 
+  @staticmethod
+  def fixed_static_ratio(ratio: float) -> tuple[float, float] | None:
+    """``static_friction_ratio_range`` for one ratio: None (MuJoCo's one coefficient) at 1."""
+    return None if ratio == 1 else (ratio, ratio)
+
   @property
   def mass_bounds_g(self) -> tuple[float, float]:
     """The mass range in force, the nominal mass when none is set."""

@@ -505,8 +505,9 @@ class RolloutOutput(NamedTuple):
 def _internal_config(base: EnvConfig, object_name: str, setting: dict[str, Any]) -> EnvConfig:
   """The env the sweep runs: settle after the grip, with settle_steps more room to do it."""
   setting = dict(setting)
-  r = setting.pop("static_friction_ratio", 1.0)
-  setting["static_friction_ratio_range"] = None if r == 1 else (r, r)
+  setting["static_friction_ratio_range"] = EnvConfig.fixed_static_ratio(
+    setting.pop("static_friction_ratio")
+  )
   return dataclasses.replace(
     base,
     object=object_name,
@@ -790,10 +791,7 @@ def cell_records(run: ObjectRun, grid: Grid, policies: Sequence[Policy]) -> list
             "object": run.object,
             "friction": float(mu),
             "mass_g": float(mass),
-            "grip_latency_s": float(run.setting["grip_latency_s"]),
-            "obs_noise_mm": float(run.setting["obs_noise_mm"]),
-            "obs_delay_steps": int(run.setting["obs_delay_steps"]),
-            "static_friction_ratio": float(run.setting["static_friction_ratio"]),
+            **{k: RESULT_FIELDS[k](run.setting[k]) for k in SETTING_FIELDS},
             "criterion": grid.criterion,
             "trials": n,
             "successes": wins,
@@ -1153,7 +1151,7 @@ def _setting_label(setting: dict[str, Any]) -> str:
     f"grip latency {setting['grip_latency_s']:g} s, obs noise {setting['obs_noise_mm']:g} mm, "
     f"obs delay {setting['obs_delay_steps']} steps"
   )
-  r = setting.get("static_friction_ratio", 1.0)
+  r = setting["static_friction_ratio"]
   return label if r == 1 else f"{label}, static friction {r:g} x sliding"
 
 

@@ -99,6 +99,17 @@ class RegraspSim:
     )
     return np.where(np.isfinite(m), m, 0.0).astype(np.float32)
 
+  def substep(self) -> None:
+    """One physics step (``sim_dt``). With ``static_friction_ratio_range`` the object's friction
+    is first set for it: the static one while it sticks, the sliding one from its breakaway until
+    it sticks again (``mdp.stick_or_slip``, from the velocity before the step, as the MJX
+    environment does)."""
+    if self.cfg.static_friction_ratio_range is not None:
+      self.sticking = bool(mdp.stick_or_slip(self.sticking, self.object_vel_mm_s))
+      mu = self.friction * (self.static_ratio if self.sticking else 1.0)
+      self.m.geom_friction[list(self.ids.object_geoms), 0] = mu
+    mujoco.mj_step(self.m, self.d)
+
   def observation(self) -> np.ndarray:
     w, o, ov, wv = self._meas[0]
     return mdp.observation(w, o, self.goal_mm, ov, wv, self.cfg, np)
@@ -121,11 +132,8 @@ class RegraspSim:
     if cfg.static_friction_ratio_range is None:
       mujoco.mj_step(m, d, nstep=cfg.n_substeps)
     else:  # one substep at a time: the object's friction is the static or the sliding one
-      geoms = list(ids.object_geoms)
       for _ in range(cfg.n_substeps):
-        self.sticking = bool(mdp.stick_or_slip(self.sticking, self.object_vel_mm_s))
-        m.geom_friction[geoms, 0] = self.friction * (self.static_ratio if self.sticking else 1.0)
-        mujoco.mj_step(m, d)
+        self.substep()
     finite = bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all())
     self._meas = self._meas[1:] + [self._measure()]
     obj_mm = self.object_mm if finite else 0.0

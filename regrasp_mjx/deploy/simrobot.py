@@ -87,7 +87,7 @@ class SimRobotConfig:
   static_friction_ratio: float = 1.0
   """The object's static friction over its sliding friction (the trial's, drawn or nominal):
   at least 1. Above 1 the object sticks until the palm's tilt beats the static friction, then
-  slides against the sliding one (``STICK_MM_S``, ``SLIP_MM_S``). MuJoCo's Coulomb contact has
+  slides against the sliding one (``mdp.STICK_MM_S``, ``mdp.SLIP_MM_S``). MuJoCo's Coulomb contact has
   one coefficient, so the twin switches its geoms' friction between the two. 1: the twin's one
   coefficient, as in training."""
   wrist_offset_rad: float = 0.0
@@ -160,14 +160,10 @@ class SimRobotConfig:
       friction_range=self.friction_range,
       mass_range_g=self.mass_range_g,
       grip_latency_s=self.grip_latency_s,
+      static_friction_ratio_range=EnvConfig.fixed_static_ratio(self.static_friction_ratio),
     )
 
 
-SLIP_MM_S = mdp.SLIP_MM_S
-"""With ``static_friction_ratio`` > 1: a stuck object faster than this along the rail has
-broken away (the training environment's switch, ``mdp.stick_or_slip``)."""
-STICK_MM_S = mdp.STICK_MM_S
-"""A sliding object slower than this sticks again."""
 EXPOSURE_STEP_MM = 0.5
 """Travel between the instants an exposure is rendered at (0.7 px on the default camera,
 under its 0.9 px optical blur)."""
@@ -400,7 +396,6 @@ class SimRobot:
     )
     self._t_phys = now
     self._history.append((now, self.sim.object_mm))
-    self._set_friction(True)
     self._next_tick = now + self.env_cfg.ctrl_dt
     self._next_frame = now
     self._frame_seq = 0
@@ -440,32 +435,15 @@ class SimRobot:
     n = int((t - self._t_phys) / dt + 1e-9)
     if n <= 0:
       return
-    stick_slip = self.cfg.static_friction_ratio != 1.0
-    if self._shutter_s <= 0 and not stick_slip:
+    if self._shutter_s <= 0 and self.env_cfg.static_friction_ratio_range is None:
       mujoco.mj_step(self.sim.m, self.sim.d, nstep=n)
       self._t_phys += n * dt
       return
     for _ in range(n):  # one substep at a time: the friction's state, the object's history
-      if stick_slip:
-        self._stick_or_slip()
-      mujoco.mj_step(self.sim.m, self.sim.d)
+      self.sim.substep()
       self._t_phys += dt
       if self._shutter_s > 0:
         self._history.append((self._t_phys, self.sim.object_mm))
-
-  def _stick_or_slip(self) -> None:
-    """Sets the object's friction for the next substep: the static one while it sticks, the
-    sliding one from its breakaway (faster than ``SLIP_MM_S``) until it sticks again (slower
-    than ``STICK_MM_S``)."""
-    sticking = bool(mdp.stick_or_slip(self._sticking, self.sim.object_vel_mm_s))
-    if sticking != self._sticking:
-      self._set_friction(sticking)
-
-  def _set_friction(self, sticking: bool) -> None:
-    sim = self.sim
-    mu = sim.friction * (self.cfg.static_friction_ratio if sticking else 1.0)
-    sim.m.geom_friction[list(sim.ids.object_geoms), 0] = mu
-    self._sticking = sticking
 
   def _exposed_positions(self, t: float) -> tuple[list[float], np.ndarray | None]:
     """The object's positions (mm) at the ``shutter_times`` of the frame whose last row closes
@@ -537,7 +515,6 @@ class SimRobot:
     if not math.isnan(obj):
       sim.d.qpos[sim.ids.object_y_qpos] = obj / 1000.0
       mujoco.mj_forward(sim.m, sim.d)
-    self._set_friction(True)  # at rest: the static friction (the trial's, at ratio 1)
     self._reset_state()
     self._t_phys = now
     self._history.clear()
