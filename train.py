@@ -64,9 +64,10 @@ def parse(argv=None):
     default="auto",
     choices=cmdline.AUTOTUNE_CHOICES,
     help="on: let XLA autotune GPU kernels and fuse GEMMs with Triton (its own default), which "
-    "compiles 3-4 s longer and runs large batches faster; off: XLA_FLAGS gets "
+    "compiles 3-8 s longer and runs large batches faster; off: XLA_FLAGS gets "
     "cmdline.FAST_COMPILE_FLAGS (always cmdline.CPU_FLAGS); auto (default): on from "
-    f"{cmdline.AUTOTUNE_MIN_BATCH:,} environments (seeds x num_envs); a bare --xla-autotune is on",
+    f"{cmdline.AUTOTUNE_MIN_BATCH:,} environments (seeds x num_envs) in runs long enough to repay "
+    "the compile (cmdline.AUTOTUNE_MIN_ENV_STEPS); a bare --xla-autotune is on",
   )
   cli.add_config_flags(p, skip={"algo", "preset"})
   return p.parse_args(argv)
@@ -144,11 +145,13 @@ def main(argv=None) -> int:
     return 2
 
   batch = cfg.seeds * cfg.num_envs
-  tuned = cmdline.autotune(args.xla_autotune, batch)
+  planned = cfg.seeds * cfg.epochs * cfg.env_steps_per_epoch
+  tuned = cmdline.autotune(args.xla_autotune, batch, planned, cfg.algo)
   if tuned and args.xla_autotune == "auto":
     print(
-      f"XLA autotuning on for {batch:,} environments (auto from "
-      f"{cmdline.AUTOTUNE_MIN_BATCH:,} on a GPU; --xla-autotune off compiles faster)"
+      f"XLA autotuning on for {batch:,} environments and {planned:,} env steps (auto from "
+      f"{cmdline.AUTOTUNE_MIN_BATCH:,} and {cmdline.AUTOTUNE_MIN_ENV_STEPS[cfg.algo]:,} for "
+      f"{cfg.algo} on a GPU; --xla-autotune off compiles faster)"
     )
   cmdline.start_jax(args.cache, tuned)  # the CUDA context starts during the imports
   import jax

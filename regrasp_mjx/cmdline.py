@@ -126,19 +126,28 @@ ignores them."""
 AUTOTUNE_CHOICES = ("auto", "on", "off")
 """train.py's ``--xla-autotune`` values (a bare ``--xla-autotune`` is ``on``)."""
 AUTOTUNE_MIN_BATCH = 16_384
-"""From this many environments (seeds x num_envs) ``--xla-autotune auto`` keeps XLA's GPU
-autotuning and Triton GEMMs. They cost 3.4-4.0 s more compiling and, on an H100, made PPO's epochs
-13% faster at 16,384 environments and 20% at 65,536; at the gpu preset's 4,096 they gave 1.5-4.7%
-(H200), less than the compile they cost in a run to 0.95 (BENCHMARKS.md "XLA's autotuning at
-large batches")."""
+"""From this many environments (seeds x num_envs) ``--xla-autotune auto`` may keep XLA's GPU
+autotuning and Triton GEMMs; below it they gave 1.5-4.7% at the gpu preset's 4,096 (H200), less
+than the compile they cost in a run to 0.95."""
+AUTOTUNE_MIN_ENV_STEPS = {"ppo": 25_000_000, "gail": 40_000_000}
+"""...and only for runs planned this long (seeds x epochs x env steps per epoch; BC, which does not
+act while learning, never): where the extra compiling is repaid. On an H100 autotuning made PPO's
+epochs 13% faster at 16,384 environments and 20% at 65,536 for 3.4-4.0 s more compiling, repaid
+after 24-27M env steps; GAIL's 15-25% at 16,384-65,536 for 5.6-8.1 s more, repaid after 29-48M
+(BENCHMARKS.md "XLA's autotuning at large batches"). The planned length, not what is left of it:
+a resumed run compiles under the same flags, so its programs come from the persistent cache."""
 
 
-def autotune(choice: str, batch: int) -> bool:
-  """Whether a run of ``batch`` environments (seeds x num_envs) compiles with XLA's autotuning
-  under ``--xla-autotune choice`` (``AUTOTUNE_CHOICES``)."""
+def autotune(choice: str, batch: int, env_steps: int, algo: str) -> bool:
+  """Whether a run of ``batch`` environments (seeds x num_envs) and ``env_steps`` planned
+  environment steps (all seeds) compiles with XLA's autotuning under ``--xla-autotune choice``
+  (``AUTOTUNE_CHOICES``)."""
   if choice not in AUTOTUNE_CHOICES:
     raise ValueError(f"--xla-autotune {choice}: expected one of {', '.join(AUTOTUNE_CHOICES)}")
-  return choice == "on" or (choice == "auto" and batch >= AUTOTUNE_MIN_BATCH)
+  if choice != "auto":
+    return choice == "on"
+  least = AUTOTUNE_MIN_ENV_STEPS.get(algo)
+  return least is not None and batch >= AUTOTUNE_MIN_BATCH and env_steps >= least
 
 
 CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=-reduce",)

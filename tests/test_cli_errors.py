@@ -326,23 +326,37 @@ def test_xla_flags_keep_the_users_flags():
   assert not cmdline.cpu_flags_set(env)
 
 
-def test_xla_autotune_auto_turns_on_at_large_batches():
+def test_xla_autotune_auto_turns_on_for_large_long_runs():
   """``--xla-autotune`` defaults to auto: XLA's autotuning from ``AUTOTUNE_MIN_BATCH``
-  environments (seeds x num_envs) on; a bare flag is on."""
+  environments (seeds x num_envs) in runs of ``AUTOTUNE_MIN_ENV_STEPS`` (per algorithm; BC never);
+  a bare flag is on."""
   import train
   from regrasp_mjx import cmdline
 
   n = cmdline.AUTOTUNE_MIN_BATCH
-  assert not cmdline.autotune("auto", n - 1) and cmdline.autotune("auto", n)
-  assert cmdline.autotune("on", 1) and not cmdline.autotune("off", 10 * n)
+  for algo, steps in cmdline.AUTOTUNE_MIN_ENV_STEPS.items():
+    assert cmdline.autotune("auto", n, steps, algo)
+    assert not cmdline.autotune("auto", n - 1, 10 * steps, algo)
+    assert not cmdline.autotune("auto", 10 * n, steps - 1, algo)
+  assert not cmdline.autotune("auto", 10 * n, 10**12, "bc")
+  assert cmdline.autotune("on", 1, 0, "bc") and not cmdline.autotune("off", 10 * n, 10**12, "ppo")
   with pytest.raises(ValueError, match="expected one of auto, on, off"):
-    cmdline.autotune("yes", n)
+    cmdline.autotune("yes", n, 10**12, "ppo")
   assert train.parse([]).xla_autotune == "auto"
   assert train.parse(["--xla-autotune"]).xla_autotune == "on"
   assert train.parse(["--xla-autotune", "off", "--algo", "ppo"]).xla_autotune == "off"
-  args = train.parse(["--preset", "gpu", "--seeds", "4"])
-  cfg = train.build_config(args)
-  assert cmdline.autotune(args.xla_autotune, cfg.seeds * cfg.num_envs)  # 4 x 4,096
+
+  def tuned(*argv):
+    args = train.parse(["--preset", "gpu", *argv])
+    cfg = train.build_config(args)
+    planned = cfg.seeds * cfg.epochs * cfg.env_steps_per_epoch
+    return cmdline.autotune(args.xla_autotune, cfg.seeds * cfg.num_envs, planned, cfg.algo)
+
+  # The gpu preset: 4,096 environments x 60 epochs of 262,144 env steps.
+  assert not tuned() and not tuned("--num-envs", "65536", "--epochs", "4")
+  assert tuned("--seeds", "4") and tuned("--num-envs", "16384", "--algo", "ppo")
+  assert not tuned("--num-envs", "16384", "--epochs", "30")  # GAIL: 31M env steps
+  assert tuned("--num-envs", "16384", "--epochs", "30", "--algo", "ppo")
 
 
 def test_xla_flags_leave_a_running_backend_alone(monkeypatch):
