@@ -3,6 +3,8 @@
 # Usage on the device machine (from the project root, .whl carried):  bash bench/gpu.sh OUTDIR JOB...
 # The wheels: `bash ../shared/device/wheels.sh flatbuffers==26.12.11` here first (eval.py's
 # program store needs flatbuffers, not among the GPU machine's listed packages).
+# More than 8 files in OUTDIR at the end (the device returns 8 at most): all but log.txt come back
+# packed in OUTDIR/results.tar (PACK=0: left as they are).
 set -uo pipefail
 out=${1:-/tmp/gpu_out}
 mkdir -p "$out"
@@ -235,3 +237,12 @@ PY
         --out "/tmp/run_gail2" --cache /tmp/jaxcache 2>&1 | grep -v warp | tee -a "$out/log.txt" ;;
   esac
 done
+
+# The device returns at most 8 files from $OUT (its README, "Limits"): with more, everything but
+# log.txt goes into one results.tar (here: tar -xf results.tar). PACK=0 leaves the files as they are.
+n=$(find "$out" -type f | wc -l)
+if [ "${PACK:-1}" != 0 ] && [ "$n" -gt 8 ]; then
+  (cd "$out" && find . -type f ! -name log.txt ! -name results.tar -print0 \
+     | tar --null -cf results.tar -T - --remove-files && find . -mindepth 1 -type d -empty -delete)
+  echo "packed $(tar -tf "$out/results.tar" | wc -l) files into $out/results.tar" | tee -a "$out/log.txt"
+fi
