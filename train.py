@@ -67,7 +67,8 @@ def parse(argv=None):
     "compiles 3-8 s longer and runs large batches faster; off: XLA_FLAGS gets "
     "cmdline.FAST_COMPILE_FLAGS (always cmdline.CPU_FLAGS); auto (default): on from "
     f"{cmdline.AUTOTUNE_MIN_BATCH:,} environments (seeds x num_envs) in runs long enough to repay "
-    "the compile (cmdline.AUTOTUNE_MIN_ENV_STEPS); a bare --xla-autotune is on",
+    "the compile (cmdline.AUTOTUNE_MIN_ENV_STEPS) and without --target-success; a bare "
+    "--xla-autotune is on",
   )
   cli.add_config_flags(p, skip={"algo", "preset"})
   return p.parse_args(argv)
@@ -146,7 +147,7 @@ def main(argv=None) -> int:
 
   batch = cfg.seeds * cfg.num_envs
   planned = cfg.seeds * cfg.epochs * cfg.env_steps_per_epoch
-  tuned = cmdline.autotune(args.xla_autotune, batch, planned, cfg.algo)
+  tuned = cmdline.autotune(args.xla_autotune, batch, planned, cfg.algo, cfg.target_success > 0)
   if tuned and args.xla_autotune == "auto":
     print(
       f"XLA autotuning on for {batch:,} environments and {planned:,} env steps (auto from "

@@ -135,19 +135,22 @@ act while learning, never): where the extra compiling is repaid. On an H100 auto
 epochs 13% faster at 16,384 environments and 20% at 65,536 for 3.4-4.0 s more compiling, repaid
 after 24-27M env steps; GAIL's 15-25% at 16,384-65,536 for 5.6-8.1 s more, repaid after 29-48M
 (BENCHMARKS.md "XLA's autotuning at large batches"). The planned length, not what is left of it:
-a resumed run compiles under the same flags, so its programs come from the persistent cache."""
+a resumed run compiles under the same flags, so its programs come from the persistent cache. A
+run with a success target counts as short: the ones measured stopped after 4-8 epochs, before
+the compile was repaid (GAIL at 16,384 to 0.95: 36.4 s untuned, 41.1 s tuned)."""
 
 
-def autotune(choice: str, batch: int, env_steps: int, algo: str) -> bool:
+def autotune(choice: str, batch: int, env_steps: int, algo: str, target: bool = False) -> bool:
   """Whether a run of ``batch`` environments (seeds x num_envs) and ``env_steps`` planned
-  environment steps (all seeds) compiles with XLA's autotuning under ``--xla-autotune choice``
-  (``AUTOTUNE_CHOICES``)."""
+  environment steps (all seeds), stopping at a success target if ``target``, compiles with XLA's
+  autotuning under ``--xla-autotune choice`` (``AUTOTUNE_CHOICES``)."""
   if choice not in AUTOTUNE_CHOICES:
     raise ValueError(f"--xla-autotune {choice}: expected one of {', '.join(AUTOTUNE_CHOICES)}")
   if choice != "auto":
     return choice == "on"
   least = AUTOTUNE_MIN_ENV_STEPS.get(algo)
-  return least is not None and batch >= AUTOTUNE_MIN_BATCH and env_steps >= least
+  long_run = least is not None and env_steps >= least and not target
+  return long_run and batch >= AUTOTUNE_MIN_BATCH
 
 
 CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=-reduce",)

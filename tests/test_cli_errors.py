@@ -339,6 +339,8 @@ def test_xla_autotune_auto_turns_on_for_large_long_runs():
     assert not cmdline.autotune("auto", n - 1, 10 * steps, algo)
     assert not cmdline.autotune("auto", 10 * n, steps - 1, algo)
   assert not cmdline.autotune("auto", 10 * n, 10**12, "bc")
+  assert not cmdline.autotune("auto", 10 * n, 10**12, "ppo", target=True)
+  assert cmdline.autotune("on", n, 10**12, "ppo", target=True)
   assert cmdline.autotune("on", 1, 0, "bc") and not cmdline.autotune("off", 10 * n, 10**12, "ppo")
   with pytest.raises(ValueError, match="expected one of auto, on, off"):
     cmdline.autotune("yes", n, 10**12, "ppo")
@@ -350,13 +352,15 @@ def test_xla_autotune_auto_turns_on_for_large_long_runs():
     args = train.parse(["--preset", "gpu", *argv])
     cfg = train.build_config(args)
     planned = cfg.seeds * cfg.epochs * cfg.env_steps_per_epoch
-    return cmdline.autotune(args.xla_autotune, cfg.seeds * cfg.num_envs, planned, cfg.algo)
+    target = cfg.target_success > 0
+    return cmdline.autotune(args.xla_autotune, cfg.seeds * cfg.num_envs, planned, cfg.algo, target)
 
   # The gpu preset: 4,096 environments x 60 epochs of 262,144 env steps.
   assert not tuned() and not tuned("--num-envs", "65536", "--epochs", "4")
   assert tuned("--seeds", "4") and tuned("--num-envs", "16384", "--algo", "ppo")
   assert not tuned("--num-envs", "16384", "--epochs", "30")  # GAIL: 31M env steps
   assert tuned("--num-envs", "16384", "--epochs", "30", "--algo", "ppo")
+  assert not tuned("--num-envs", "16384", "--target-success", "0.95")
 
 
 def test_xla_flags_leave_a_running_backend_alone(monkeypatch):
