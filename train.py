@@ -74,6 +74,18 @@ def parse(argv=None):
   return p.parse_args(argv)
 
 
+def _planned_env_steps(cfg: TrainConfig) -> int:
+  return cfg.seeds * cfg.epochs * cfg.env_steps_per_epoch
+
+
+def xla_autotune(choice: str, cfg: TrainConfig) -> bool:
+  """Whether ``cfg``'s run compiles with XLA's autotuning under ``--xla-autotune choice``
+  (``cmdline.autotune`` on its environments, planned env steps, algorithm and target)."""
+  batch = cfg.seeds * cfg.num_envs
+  target = cfg.target_success > 0
+  return cmdline.autotune(choice, batch, _planned_env_steps(cfg), cfg.algo, target)
+
+
 def build_config(args) -> TrainConfig:
   ov = cli.overrides(args)
   if args.algo:
@@ -145,14 +157,13 @@ def main(argv=None) -> int:
     print(f"error: {e}", file=sys.stderr)
     return 2
 
-  batch = cfg.seeds * cfg.num_envs
-  planned = cfg.seeds * cfg.epochs * cfg.env_steps_per_epoch
-  tuned = cmdline.autotune(args.xla_autotune, batch, planned, cfg.algo, cfg.target_success > 0)
+  tuned = xla_autotune(args.xla_autotune, cfg)
   if tuned and args.xla_autotune == "auto":
     print(
-      f"XLA autotuning on for {batch:,} environments and {planned:,} env steps (auto from "
-      f"{cmdline.AUTOTUNE_MIN_BATCH:,} and {cmdline.AUTOTUNE_MIN_ENV_STEPS[cfg.algo]:,} for "
-      f"{cfg.algo} on a GPU; --xla-autotune off compiles faster)"
+      f"XLA autotuning on for {cfg.seeds * cfg.num_envs:,} environments and "
+      f"{_planned_env_steps(cfg):,} env steps (auto from {cmdline.AUTOTUNE_MIN_BATCH:,} and "
+      f"{cmdline.AUTOTUNE_MIN_ENV_STEPS[cfg.algo]:,} for {cfg.algo} on a GPU; --xla-autotune off "
+      "compiles faster)"
     )
   cmdline.start_jax(args.cache, tuned)  # the CUDA context starts during the imports
   import jax

@@ -350,10 +350,7 @@ def test_xla_autotune_auto_turns_on_for_large_long_runs():
 
   def tuned(*argv):
     args = train.parse(["--preset", "gpu", *argv])
-    cfg = train.build_config(args)
-    planned = cfg.seeds * cfg.epochs * cfg.env_steps_per_epoch
-    target = cfg.target_success > 0
-    return cmdline.autotune(args.xla_autotune, cfg.seeds * cfg.num_envs, planned, cfg.algo, target)
+    return train.xla_autotune(args.xla_autotune, train.build_config(args))
 
   # The gpu preset: 4,096 environments x 60 epochs of 262,144 env steps.
   assert not tuned() and not tuned("--num-envs", "65536", "--epochs", "4")
