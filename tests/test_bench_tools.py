@@ -1,5 +1,5 @@
-"""The benchmark scripts' own arithmetic: the profile's attribution, the PPO race table and
-state_cost's solver specs.
+"""The benchmark scripts' own arithmetic: the profile's attribution, the PPO race table,
+state_cost's solver specs and solver_loop's loop names.
 
 ``bench/profile_epoch.py`` is checked on a real trace of a small compiled program whose scopes
 are known; ``bench/ppo_race.py`` on logs with hand-computed figures.
@@ -173,3 +173,19 @@ def test_state_cost_solver_specs():
   ]:
     with pytest.raises(argparse.ArgumentTypeError, match=f"^{re.escape(bad)}: {msg}"):
       sc.solver_spec(bad)
+
+
+def test_solver_loop_names():
+  """``while`` is MJX's own solve and line search; ``scan`` and ``chunkK`` the masked Newton loops;
+  ``+ls`` the line search as a while_loop; anything else is a one-line error naming the loop and
+  what is expected."""
+  sl = _load("solver_loop")
+  assert sl.loop_fns("while") == (sl.solver.solve, sl.solver._while_loop_scan)
+  assert sl.loop_fns("scan+ls") == (sl.solve_masked, sl.ls_while)
+  solve, ls_loop = sl.loop_fns("chunk4")
+  assert callable(solve) and ls_loop is sl.solver._while_loop_scan
+  for bad in ["chunk0", "chunk", "chunkx", "for", "while+LS", "+ls"]:
+    with pytest.raises(
+      ValueError, match=f"^loop '{re.escape(bad)}': expected while, scan or chunkK"
+    ):
+      sl.loop_fns(bad)
