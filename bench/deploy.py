@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import pathlib
 import platform
@@ -27,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
 
-from regrasp_mjx import cmdline  # noqa: E402
+from regrasp_mjx import cmdline, io  # noqa: E402
 from regrasp_mjx.deploy import synthetic as S  # noqa: E402
 from regrasp_mjx.deploy.marker import MarkerEstimator  # noqa: E402
 from regrasp_mjx.deploy.policy import load_policy, save_policy  # noqa: E402
@@ -341,9 +340,7 @@ def main() -> None:
   res["policy"] = policy_rate(20_000 if args.quick else 200_000)
   res["wall_s"] = time.time() - t_start
 
-  out = pathlib.Path(args.out)
-  out.parent.mkdir(parents=True, exist_ok=True)
-  out.write_text(json.dumps(res, indent=2) + "\n")
+  out = io.atomic_write_json(args.out, res)
   print_table(res)
   print(f"wrote {out}")
 

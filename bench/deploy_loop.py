@@ -54,7 +54,7 @@ import time
 
 import numpy as np
 
-from regrasp_mjx import cmdline
+from regrasp_mjx import cmdline, io
 from regrasp_mjx.deploy.run import GRIP_MODELS, ControllerConfig, add_slide_args
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
@@ -459,9 +459,7 @@ def main(argv: list[str] | None = None) -> int:
           ]
           print(f"| {fps:g} | " + " | ".join(f"{g['true_success']:.2f}" for g in cells) + " |")
   result["load_average_end"] = os.getloadavg()
-  out = pathlib.Path(args.out)
-  out.parent.mkdir(parents=True, exist_ok=True)
-  out.write_text(json.dumps(result, indent=2) + "\n")
+  out = io.atomic_write_json(args.out, result)
   print(f"wrote {out}")
   return 0
 

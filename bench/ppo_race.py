@@ -30,6 +30,8 @@ import pathlib
 import re
 import statistics
 
+from regrasp_mjx import io
+
 
 def ours(run: pathlib.Path, target: float, log: pathlib.Path | None = None) -> dict:
   """The summary of a train.py run folder (seed 0) from its metrics.csv (and its log)."""
@@ -158,7 +160,7 @@ def main():
       if a and b:
         print(f"time to target ratio (ours / Brax), {what}: {a:.1f} / {b:.1f} s = {a / b:.2f}")
   if args.out:
-    args.out.write_text(json.dumps(rows, indent=1))
+    io.atomic_write_json(args.out, rows)
 
 
 if __name__ == "__main__":

@@ -107,7 +107,7 @@ def main():
   )
   p.add_argument("--out", type=pathlib.Path, default=None, help="JSON output path")
   args = p.parse_args()
-  from regrasp_mjx import cmdline
+  from regrasp_mjx import cmdline, io
 
   cmdline.xla_flags(gpu_compile=False)  # CPU_FLAGS as train.py sets them; XLA's GPU defaults
   device = jax.devices()[0]
@@ -176,8 +176,7 @@ def main():
         f"{r['physics_steps_per_s']:>14,}{r['compile_s']:>11}"
       )
   if args.out:
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    io.atomic_write_json(args.out, {"meta": meta, "rows": rows})
 
 
 if __name__ == "__main__":

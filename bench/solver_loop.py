@@ -159,7 +159,7 @@ def main():
       loop_fns(loop)
     except ValueError as e:
       p.error(f"--loops: {e}")
-  from regrasp_mjx import cmdline
+  from regrasp_mjx import cmdline, io
 
   cmdline.xla_flags(gpu_compile=False)  # as bench/sim.py: CPU_FLAGS, XLA's GPU defaults
   rows = []
@@ -209,7 +209,7 @@ def main():
     "date": time.strftime("%Y-%m-%d"),
   }
   if args.out:
-    args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    io.atomic_write_json(args.out, {"meta": meta, "rows": rows})
   print(f"\n{meta['device']}, jax {meta['jax']}, {args.steps} steps, fastest of {args.repeats}")
   print(
     "| environments | Newton loop | env steps/s | vs while | compile | max deviation | envs > 1 mm "

@@ -16,7 +16,6 @@ one at a time with running them at once.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import platform
@@ -55,7 +54,7 @@ def random_policies(n: int = 3, hidden: int = 128) -> list:
 
 
 def main() -> None:
-  from regrasp_mjx import cmdline
+  from regrasp_mjx import cmdline, io
   from regrasp_mjx import evaluation as ev
 
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -151,10 +150,8 @@ def main() -> None:
       "grid": grid.to_dict(),
       "policies": [q.name for q in policies],
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(
-      json.dumps({"meta": meta, "repeats": repeats, "total_wall_s": round(total, 2)}, indent=2)
-      + "\n"
+    io.atomic_write_json(
+      args.out, {"meta": meta, "repeats": repeats, "total_wall_s": round(total, 2)}
     )
     print(f"wrote {args.out}")
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import pathlib
 import platform
 import statistics
@@ -101,7 +100,7 @@ def main():
   )
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
-  from regrasp_mjx import cmdline
+  from regrasp_mjx import cmdline, io
 
   cmdline.xla_flags(gpu_compile=False)  # CPU_FLAGS as train.py sets them; XLA's GPU defaults
 
@@ -203,8 +202,7 @@ def main():
     "rows": rows,
   }
   if args.out:
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1))
+    io.atomic_write_json(args.out, result)
   return result
 
 
