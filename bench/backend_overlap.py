@@ -13,7 +13,6 @@ regrasp_mjx.run``) and as train.py runs them (``cmdline.start_backend`` before t
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 
@@ -74,8 +73,9 @@ def main(argv=None) -> int:
   print("(backend: serial, the backend's start; thread, starting the thread; imports:")
   print(" regrasp_mjx.run; wait: wait_backend after them; the first pair warms the file cache)")
   if args.out:
-    with open(args.out, "w") as f:
-      json.dump(rows, f, indent=2)
+    from regrasp_mjx import io
+
+    io.atomic_write_json(args.out, rows)
   return 0
 
 
