@@ -30,6 +30,7 @@ import sys
 import threading
 import time
 
+import cv2
 import mujoco
 import numpy as np
 import pytest
@@ -192,6 +193,40 @@ def test_frame_datagrams_round_trip_and_reject_damage():
       time.sleep(0.05)
       f = src.poll()
       assert f is not None and f.t_capture == 9.5 and src.counts["accepted"] == 2
+    finally:
+      src.close()
+
+
+def test_frame_client_drops_future_and_undecodable_frames():
+  # A frame stamped 11 days ahead would stay the newest for good (every later one "old"), and a
+  # JPEG whose header claims 65,500 x 65,500 pixels makes cv2.imdecode raise, not return None:
+  # both are dropped and counted, and the stream goes on.
+  img = np.zeros((48, 64), np.uint8)
+  ok, jpeg = cv2.imencode(".jpg", img)
+  huge = bytearray(jpeg.tobytes())
+  sof = huge.find(b"\xff\xc0")
+  huge[sof + 5 : sof + 9] = (65500).to_bytes(2, "big") * 2
+  head = bytearray(run.encode_frame(img, 2, 99.0)[: run.FRAME_HEADER.size])
+  head[-4:] = len(huge).to_bytes(4, "little")
+  bomb = run.stamp_frame(bytes(head) + bytes(huge), 99.0)
+  assert not isinstance(run.parse_frame(bomb), str)  # well-formed: magic, length and CRC hold
+  with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) as server:
+    server.bind(("127.0.0.1", 0))
+    src = run.UdpFrameSource(server.getsockname(), clock=lambda: 100.0)
+    try:
+      src.subscribe()
+      _, client = server.recvfrom(64)
+      for data in (run.stamp_frame(run.encode_frame(img, 1, 100.0 + 1e6), 100.0), bomb):
+        server.sendto(data, client)
+        select.select([src], [], [], 2.0)
+        time.sleep(0.05)
+        assert src.poll() is None
+      assert src.counts["future"] == 1 and src.counts["decode_error"] == 1
+      server.sendto(run.stamp_frame(run.encode_frame(img, 3, 99.5), 99.5), client)
+      select.select([src], [], [], 2.0)
+      time.sleep(0.05)
+      f = src.poll()
+      assert f is not None and f.seq == 3 and src.counts["accepted"] == 1
     finally:
       src.close()
 

@@ -271,6 +271,21 @@ def test_receiver_stale_with_known_offset():
   _check_identity(r)
 
 
+def test_receiver_drops_messages_from_the_future_with_a_known_offset():
+  # One well-formed datagram stamped 11 days ahead (a sender clock that stepped, a corrupt
+  # stamp): accepted, it would stay the newest and lock every later message out as out of order.
+  r = p.Receiver(max_age_s=0.05, clock_offset_s=100.0)
+  assert isinstance(r.accept(_msg(0, 1.0), t_recv=101.01), p.Message)
+  assert r.accept(_msg(1, 1.0 + 1e6), t_recv=101.02) == p.Reason.FUTURE
+  # its seq looks like a restart's (not newer, t_send newer): dropped all the same
+  assert r.accept(_msg(0, 1.0 + 1e6), t_recv=101.02) == p.Reason.FUTURE
+  # within max_age_s ahead (a clock a few ms off) it is taken; the stream goes on
+  assert isinstance(r.accept(_msg(2, 1.07), t_recv=101.03), p.Message)
+  assert isinstance(r.accept(_msg(3, 1.08), t_recv=101.085), p.Message)
+  assert r.counts["future"] == 2 and r.newest_seq == 3 and r.counts["restart"] == 0
+  _check_identity(r)
+
+
 def test_receiver_estimates_offset_from_the_fastest_message():
   r = p.Receiver(max_age_s=0.05, drift=0.0)
   # true offset 500 s; latencies 30 ms, then 2 ms (the estimate tightens), then 40 and 60 ms

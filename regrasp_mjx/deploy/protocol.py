@@ -76,9 +76,16 @@ class Reason(enum.StrEnum):
   DUPLICATE = "duplicate"
   OUT_OF_ORDER = "out_of_order"
   STALE = "stale"
+  FUTURE = "future"
 
 
-FILTER_REASONS = (Reason.UNEXPECTED_TYPE, Reason.DUPLICATE, Reason.OUT_OF_ORDER, Reason.STALE)
+FILTER_REASONS = (
+  Reason.UNEXPECTED_TYPE,
+  Reason.DUPLICATE,
+  Reason.OUT_OF_ORDER,
+  Reason.STALE,
+  Reason.FUTURE,
+)
 """Reasons ``Receiver`` adds; every other Reason comes from ``decode``."""
 PARSE_REASONS = tuple(r for r in Reason if r not in FILTER_REASONS)
 
@@ -407,8 +414,9 @@ class Receiver:
 
   A decoded message is dropped as ``unexpected_type`` (not in ``types``), ``duplicate`` (its seq
   was already accepted, within the last ``window`` seqs), ``out_of_order`` (its seq is older than
-  the newest accepted one: late messages are useless to a controller) or ``stale`` (older than
-  ``max_age_s``). Sequence comparison is modulo 2**32 (``seq_newer``), so wraparound is seamless.
+  the newest accepted one: late messages are useless to a controller), ``stale`` (older than
+  ``max_age_s``) or, with a known ``clock_offset_s``, ``future`` (stamped more than ``max_age_s``
+  after it was received). Sequence comparison is modulo 2**32 (``seq_newer``), so wraparound is seamless.
 
   Age. The sender stamps ``t_send`` from its own monotonic clock; the receiver estimates the
   clock offset ``theta`` with a min-filter over ``t_recv - t_send`` (offset plus the smallest
@@ -504,9 +512,15 @@ class Receiver:
         dup = back < self.window and (seen >> back) & 1
         return Reason.DUPLICATE if dup else Reason.OUT_OF_ORDER
       restart, top, theta = True, None, self.clock_offset_s
-    # Nothing is committed until the message passes the age check, so a stale datagram (even one
+    # Nothing is committed until the message passes the age checks, so a stale datagram (even one
     # that looks like a restart) leaves the receiver's state exactly as it was.
     sample = t_recv - msg.t_send
+    # From the future (a known offset only): stamped later than it was received by more than
+    # max_age_s. A sender clock that stepped forward or a corrupt stamp; accepted, it would stay
+    # the newest and every later message would be out of order. An estimated offset cannot tell
+    # it from a first message that came late (theta only falls to it), so it is not judged there.
+    if self.clock_offset_s is not None and sample - self.clock_offset_s < -self.max_age_s:
+      return Reason.FUTURE
     if self.clock_offset_s is None:
       theta = (
         sample if theta is None else min(theta + self.drift * (t_recv - self._theta_t), sample)

@@ -37,7 +37,7 @@ heard from within ``SUBSCRIPTION_S``. A frame is one datagram (at most 65,507 by
   n u32 | n bytes of greyscale JPEG | crc32 u32 (of every byte before it)
 
 ``t_capture`` is the exposure time in the sender's clock; a client adds its
-``clock_offset_s`` (0: one host, the stream's intended use). The client drops datagrams that fail the checks and frames not newer than the newest it accepted.
+``clock_offset_s`` (0: one host, the stream's intended use). The client drops datagrams that fail the checks, frames stamped more than ``FRAME_FUTURE_S`` after their receipt, and frames not newer than the newest it accepted.
 
 Imports numpy, OpenCV and the standard library only.
 """
@@ -111,6 +111,10 @@ SUBSCRIBE_EVERY_S = 0.25
 """How often a client renews its subscription (clock seconds)."""
 SUBSCRIPTION_S = 1.0
 """A server streams to a client for this long after its last SUBSCRIBE (clock seconds)."""
+FRAME_FUTURE_S = 0.1
+"""A frame captured (``t_capture`` + the client's offset) more than this after the client
+received it is dropped as ``future``: a sender clock that stepped, or a corrupt stamp, would
+otherwise be the newest frame for good and every later frame ``old``."""
 
 
 class Frame(NamedTuple):
@@ -179,7 +183,9 @@ class UdpFrameSource:
   backlog costs no decoding. Datagrams from any address but ``server`` (resolved once, as
   ``link.UdpEndpoint``'s peer) are dropped as ``foreign``: another sender on the network cannot
   put frames, hence object positions, into the loop. ``counts``: received, accepted, old (not
-  newer than the last accepted), foreign, decode_error and one key per parse reason.
+  newer than the last accepted), future (stamped over ``FRAME_FUTURE_S`` after its receipt),
+  foreign, decode_error (a JPEG that OpenCV cannot or will not decode) and one key per parse
+  reason.
   """
 
   def __init__(
@@ -205,7 +211,7 @@ class UdpFrameSource:
     self._last_sub = -math.inf
     self._newest_t = -math.inf
     self.counts: dict[str, int] = dict.fromkeys(
-      ("received", "accepted", "old", "foreign", "decode_error", "socket_errors"), 0
+      ("received", "accepted", "old", "future", "foreign", "decode_error", "socket_errors"), 0
     )
 
   def fileno(self) -> int:
@@ -240,6 +246,9 @@ class UdpFrameSource:
         self.counts[parsed] = self.counts.get(parsed, 0) + 1
         continue
       seq, t_capture, _, jpeg = parsed
+      if t_capture + self.clock_offset_s > self.clock() + FRAME_FUTURE_S:
+        self.counts["future"] += 1
+        continue
       if t_capture <= self._newest_t or (best is not None and t_capture <= best[1]):
         self.counts["old"] += 1
         continue
@@ -249,7 +258,10 @@ class UdpFrameSource:
     if best is None:
       return None
     seq, t_capture, jpeg = best
-    image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+    try:  # a header claiming more pixels than OpenCV's limit raises instead of returning None
+      image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+    except cv2.error:
+      image = None
     if image is None:
       self.counts["decode_error"] += 1
       return None
