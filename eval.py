@@ -183,9 +183,16 @@ def trial_outcome(result, run, p: int, k: int) -> str:
   return "success" if won else "fail"
 
 
+def video_stem(policy: str, obj: str, mu: float, mass_g: float, goal_mm: float, k: int) -> str:
+  """A recorded trial's file name: its setting, and its trial index ``k``, without which trials
+  of one cell and goal (explicit goals, or random ones equal to the millimetre) would share it."""
+  from regrasp_mjx import evaluation as ev
+
+  return ev.safe_name(f"{policy}_{obj}_mu{mu:g}_m{mass_g:g}_g{goal_mm:.0f}mm_t{k}")
+
+
 def render_videos(result, out_dir: pathlib.Path, log=print) -> list[pathlib.Path]:
   """One video per recorded trial and policy (the trials the sweep kept the qpos of)."""
-  from regrasp_mjx import evaluation as ev
   from regrasp_mjx import render
 
   paths = []
@@ -197,7 +204,7 @@ def render_videos(result, out_dir: pathlib.Path, log=print) -> list[pathlib.Path
         end = int(run.summary["end_step"][p, k])
         ok = trial_outcome(result, run, p, k)
         mu, mass, goal = float(run.friction[k]), float(run.mass_g[k]), float(run.goal_mm[k])
-        stem = ev.safe_name(f"{name}_{run.object}_mu{mu:g}_m{mass:g}_g{goal:.0f}mm")
+        stem = video_stem(name, run.object, mu, mass, goal, k)
         path = render.render_trial(
           run.object,
           run.qpos[: end + 1, p, r],

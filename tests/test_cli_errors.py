@@ -18,6 +18,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
+from regrasp_mjx import io
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 POLICY = ROOT / "policies" / "gail_cuboid.npz"
 
@@ -50,6 +52,16 @@ def files(tmp_path_factory):
     (d / f"{name}.json").write_text(json.dumps({**marker, field: value}))
   (d / "run").mkdir()
   (d / "run" / "config.json").write_bytes(pickle.dumps({"algo": "gail"}))
+  # Valid policy files the controller cannot run: an observation it does not measure, actions
+  # in another order.
+  arrays = io.load_npz(POLICY)
+  meta = json.loads(arrays["metadata"].tobytes())
+  for name, change in [
+    ("odd_obs", {"obs_names": ["object_height_mm", *meta["obs_names"][1:]]}),
+    ("swapped_actions", {"actions": [meta["actions"][i] for i in (0, 2, 1)]}),
+  ]:
+    text = json.dumps({**meta, **change}).encode()
+    io.atomic_save_npz(d / f"{name}.npz", {**arrays, "metadata": np.frombuffer(text, np.uint8)})
   return d
 
 
@@ -147,6 +159,15 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (deploy_with(summary=folder), (folder, "is a directory")),
     (deploy_with(log=f"{under}.csv"), below),
     (deploy_with(camera=missing), (missing, "no such file")),
+    (
+      deploy_with(policy=str(d / "odd_obs.npz")),
+      "odd_obs.npz: the policy observes ['object_height_mm'], which the controller cannot provide",
+    ),
+    (
+      deploy_with(policy=str(d / "swapped_actions.npz")),
+      "swapped_actions.npz: the policy's actions are ['hold', '-0.01 rad', '+0.01 rad'], the "
+      "controller's ['hold', '+0.01 rad', '-0.01 rad']",
+    ),
     (deploy_with(goals="5000"), "--goals must be finite"),
     (deploy_with(goals="a,b"), ("--goals expects comma-separated numbers in mm", "got 'a,b'")),
     (deploy_with(trials="-1"), "--trials must be >= 1, got -1"),

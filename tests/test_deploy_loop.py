@@ -39,6 +39,7 @@ from regrasp_mjx import demos, expert
 from regrasp_mjx.config import EnvConfig
 from regrasp_mjx.deploy import link, protocol, run, simrobot, slide, teleop
 from regrasp_mjx.deploy import synthetic as S
+from regrasp_mjx.deploy.calibrate import CameraCalibration
 from regrasp_mjx.deploy.policy import load_policy
 from regrasp_mjx.sim import RegraspSim
 
@@ -92,8 +93,9 @@ def serving(**kw):
 
 
 @contextlib.contextmanager
-def controller(robot, policy, cfg, impairments=None, seed=0):
-  """A Controller talking to ``robot``; yields (controller, tap, log rows)."""
+def controller(robot, policy, cfg, impairments=None, seed=0, calibration=None):
+  """A Controller talking to ``robot`` (its estimator on ``calibration``, by default the robot
+  camera's); yields (controller, tap, log rows)."""
   clock = robot.clock
   taps = []
 
@@ -111,7 +113,7 @@ def controller(robot, policy, cfg, impairments=None, seed=0):
   rows = []
   cam = run.UdpFrameSource(robot.camera_address, clock=clock)
   ep = link.UdpEndpoint(peer=robot.address, receiver=rx, wrap=wrap, clock=clock)
-  est = run.MarkerSetup.from_scene(robot.scene).estimator(robot.camera)
+  est = run.MarkerSetup.from_scene(robot.scene).estimator(calibration or robot.camera)
   try:
     yield run.Controller(policy, ep, cam, est, cfg, clock=clock, log=rows.append), taps[0], rows
   finally:
@@ -822,6 +824,23 @@ def test_lost_marker_holds_then_stops(tilt):
   assert cfg.stop_s < rows[first_stop]["marker_age_s"] <= cfg.stop_s + 0.1
   assert set(modes[first_stop:]) == {"stop"}
   assert_fresh_or_holding(rows, cfg)
+
+
+def test_refused_frames_are_named_in_the_trial_line(tilt):
+  # A calibration for another resolution: the estimator refuses every frame, the trial stops on
+  # the lost marker, and its line says why instead of only "marker 0/N frames".
+  cfg = run.ControllerConfig(hold_s=0.1, stop_s=0.3, **FAST)
+  with serving() as robot:
+    w, h = robot.camera.image_size
+    half = CameraCalibration(
+      robot.camera.K * [[0.5], [0.5], [1]], robot.camera.dist, (w // 2, h // 2)
+    )
+    with controller(robot, tilt, cfg, calibration=half) as (ctrl, _, _):
+      s = ctrl.run_trial(40.0, seed=1, trial=0)
+  assert s.outcome == "stopped" and s.stop_reason == "marker" and s.detected == 0, s.line()
+  assert s.bad_frames == s.frames > 0
+  want = f"{s.frames} frames refused: frame is {w}x{h} but the calibration is for {w // 2}x{h // 2}"
+  assert want in s.line(), s.line()
 
 
 def test_no_feedback_ever_sends_only_stop(tilt):

@@ -392,6 +392,19 @@ def test_video_captions_use_the_tables_criterion(cli):
     assert outcomes.count("success") == rec["successes"]
 
 
+def test_recorded_trials_get_their_own_video_files(cli):
+  # Explicit goals repeat across a cell's trials (and random ones can round to one millimetre):
+  # the trial index keeps every recorded trial's file.
+  grid = ev.Grid(objects=("cuboid",), friction=(0.3,), mass_g=(150.0,), trials=5, goals_mm=(40.0,))
+  tr = ev.trial_arrays(grid, EnvConfig())
+  ks = ev.video_trials(grid, 3, 0)
+  stems = {
+    cli.video_stem("gail", "cuboid", tr["friction"][k], tr["mass_g"][k], tr["goal_mm"][k], k)
+    for k in ks
+  }
+  assert len(ks) == 3 and len(stems) == 3, stems
+
+
 def test_write_video_leaves_no_partial_file(tmp_path):
   """An interrupted write (Ctrl-C mid-encoding) keeps the previous file and leaves no temporary;
   MP4 and GIF both."""

@@ -780,6 +780,10 @@ class TrialSummary:
   then)."""
   slide_ratio: float = math.nan
   """Its static over its sliding friction (1 unless ``slide_ratio_max`` > 1; NaN as above)."""
+  bad_frames: int = 0
+  """Frames the marker estimator refused (a size other than the calibration's, say)."""
+  frame_error: str = ""
+  """Why, for the last of them ("" when none)."""
 
   def line(self) -> str:
     tg = f"grip at {self.time_to_grip_s:.2f} s" if self.gripped else "no grip"
@@ -797,6 +801,7 @@ class TrialSummary:
         if math.isfinite(self.slide_ratio) and self.slide_ratio != 1.0
         else ""
       )
+      + (f", {self.bad_frames} frames refused: {self.frame_error}" if self.bad_frames else "")
     )
 
 
@@ -942,6 +947,19 @@ def predict_mm(mk: _Marker, horizon_s: float, model: str = "velocity") -> float:
   return mk.pos_mm + v * h + 0.5 * a * h * h
 
 
+def check_policy(policy: NumpyPolicy) -> None:
+  """Raises ValueError unless the controller can run ``policy``: it observes only what the
+  controller measures, and its actions are the controller's (0 hold, 1 +step, 2 -step)."""
+  observation_fn(policy.metadata["obs_names"])
+  step = float(policy.metadata["wrist_step_rad"])
+  expected = ["hold", f"+{step} rad", f"-{step} rad"]
+  if policy.actions != expected:
+    raise ValueError(
+      f"the policy's actions are {policy.actions}, the controller's {expected} (wrist_step_rad "
+      f"{step}); it cannot run this policy"
+    )
+
+
 class _Feedback(NamedTuple):
   angle_rad: float
   vel_rad_s: float
@@ -1018,6 +1036,7 @@ class Controller:
     self._slide_until = math.inf  # detections captured after this are not fitted (the grip's)
     self.clock = clock or ScaledClock(1.0)
     self.log = log
+    check_policy(policy)
     self.obs = observation_fn(policy.metadata["obs_names"])
     self.wrist_step = float(policy.metadata["wrist_step_rad"])
     self.safety = self._new_safety()
@@ -1039,6 +1058,8 @@ class Controller:
     self._min_seq: int | None = None
     self._min_capture = -math.inf
     self._acks: list[tuple[protocol.Message, protocol.Ack]] = []
+    self.frame_error = ""
+    """Why the marker estimator refused the last frame it refused."""
     # frames, detected, frame_s, estimate_s, latency, frame_cpu_s
     self._frame_stats = [0, 0, 0.0, 0.0, math.nan, 0.0]
     self._fd = camera.fileno() if hasattr(camera, "fileno") else None
@@ -1108,8 +1129,9 @@ class Controller:
     t1 = time.perf_counter()
     try:
       est = self.estimator.estimate(frame.image)
-    except (ValueError, cv2.error):  # a malformed frame (wrong size, dtype) is a frame missed
+    except (ValueError, cv2.error) as e:  # a malformed frame (wrong size, dtype) is one missed
       self.counts["bad_frames"] += 1
+      self.frame_error = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
       st[2] += time.perf_counter() - t0
       return
     t2 = time.perf_counter()
@@ -1195,6 +1217,7 @@ class Controller:
     self.safety = self._new_safety()
     self.safety.reset(t_start)
     self._frame_stats = [0, 0, 0.0, 0.0, math.nan, 0.0]
+    bad_frames0 = self.counts["bad_frames"]
 
     phase, target, grip = Phase.APPROACH, math.nan, 0.0
     start_rad: float | None = None
@@ -1409,6 +1432,8 @@ class Controller:
       grip_speed_mm_s=v_grip,
       slide_friction=math.nan if mu is None else mu,
       slide_ratio=ratio,
+      bad_frames=self.counts["bad_frames"] - bad_frames0,
+      frame_error=self.frame_error if self.counts["bad_frames"] > bad_frames0 else "",
     )
 
 
@@ -1648,6 +1673,10 @@ def main(argv: Sequence[str] | None = None) -> int:
       if out:
         cmdline.check_output(out, flag, "a file")  # the folders above are made when it opens
     policy = load_policy(args.policy)
+    try:
+      check_policy(policy)
+    except ValueError as e:
+      raise ValueError(f"policy {args.policy}: {e}") from None
     calib = CameraCalibration.load(args.calibration)
     if args.marker:
       setup = MarkerSetup.load(args.marker)
