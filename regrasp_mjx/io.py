@@ -137,5 +137,5 @@ def array_to_json(arr: np.ndarray, what: str = "metadata"):
     raise FileFormatError(f"{what}: expected a 1-D uint8 JSON array, got {arr.dtype} {arr.shape}")
   try:
     return json.loads(arr.tobytes().decode())
-  except (UnicodeDecodeError, json.JSONDecodeError) as e:
+  except (UnicodeDecodeError, ValueError, RecursionError) as e:  # an int of 4,300 digits too
     raise FileFormatError(f"{what}: not valid JSON ({e})") from e

@@ -48,6 +48,7 @@ def files(tmp_path_factory):
     ("marker_str_size", "marker_size_mm", "50"),
     ("marker_null_size", "marker_size_mm", None),
     ("marker_null_id", "marker_id", None),
+    ("marker_id_60", "marker_id", 60),
   ]:
     (d / f"{name}.json").write_text(json.dumps({**marker, field: value}))
   (d / "run").mkdir()
@@ -61,6 +62,10 @@ def files(tmp_path_factory):
     ("swapped_actions", {"actions": [meta["actions"][i] for i in (0, 2, 1)]}),
   ]:
     text = json.dumps({**meta, **change}).encode()
+    io.atomic_save_npz(d / f"{name}.npz", {**arrays, "metadata": np.frombuffer(text, np.uint8)})
+  # Metadata Python's json refuses with other errors than JSONDecodeError.
+  for name, extra in [("deep", "[" * 100_000 + "]" * 100_000), ("bigint", "1" * 5000)]:
+    text = (json.dumps(meta)[:-1] + f', "extra": {extra}}}').encode()
     io.atomic_save_npz(d / f"{name}.npz", {**arrays, "metadata": np.frombuffer(text, np.uint8)})
   return d
 
@@ -149,6 +154,8 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (calib + [folder], (folder, "holds no images")),  # a folder is fine, an empty one not
     (calib + [text, "--square-mm", "-3"], "square size must be a positive number"),
     (calib + [text, "--frobnicate"], "unrecognized arguments: --frobnicate"),
+    (calib + [text, "--out", folder], (folder, "is a directory, expected a calibration .json")),
+    (calib + [text, "--out", f"{under}.json"], below),
     # python -m regrasp_mjx.deploy.run
     (deploy_with(policy=missing), (missing, "no such file")),
     (deploy_with(policy=folder), (folder, "is a directory")),
@@ -168,9 +175,16 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
       "swapped_actions.npz: the policy's actions are ['hold', '-0.01 rad', '+0.01 rad'], the "
       "controller's ['hold', '+0.01 rad', '-0.01 rad']",
     ),
+    (deploy_with(policy=str(d / "deep.npz")), "deep.npz: metadata: not valid JSON (maximum"),
+    (deploy_with(policy=str(d / "bigint.npz")), "bigint.npz: metadata: not valid JSON (Exceeds"),
     (deploy_with(goals="5000"), "--goals must be finite"),
     (deploy_with(goals="a,b"), ("--goals expects comma-separated numbers in mm", "got 'a,b'")),
-    (deploy_with(trials="-1"), "--trials must be >= 1, got -1"),
+    (deploy_with(trials="-1"), "--trials must be in [1, 1,000,000], got -1"),
+    (deploy_with(trials="1000000000000"), "--trials must be in [1, 1,000,000], got 1000000000000"),
+    (
+      deploy_with(bind=unbindable),
+      f"--bind {unbindable}: cannot bind (Cannot assign requested address)",
+    ),
     (deploy_with(seed="-1"), "--seed must be an integer in [0, "),
     (deploy_with(realtime_factor="0"), "realtime factor"),
     (deploy_with(camera_fps="nan"), "--camera-fps must be finite and > 0, got nan"),
@@ -179,6 +193,10 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (
       deploy_with(marker=str(d / "marker_null_id.json")),
       "marker_null_id.json: marker_id must be an integer >= 0, got None",
+    ),
+    (
+      deploy_with(marker=str(d / "marker_id_60.json")),
+      "marker_id_60.json: marker_id must be in [0, 49] (the ArUco dictionary's ids), got 60",
     ),
     *[
       (
@@ -231,6 +249,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (sim + ["--object", "anvil"], "unknown object 'anvil'"),
     (sim + ["--port", "99999"], "--port must be in [0, 65535], got 99999"),
     (sim + ["--frame-loss", "2"], "--frame-loss must be a probability in [0, 1], got 2.0"),
+    (sim + ["--seed", "-1"], "--seed must be an integer in [0, 2**63), got -1"),
     (sim + ["--friction", "x,y"], "--friction expects LO,HI or one number, got 'x,y'"),
     (sim + ["--trial-log", folder], (folder, "is a directory")),
     (sim + ["--write-setup", text], (text, "is a file")),

@@ -25,6 +25,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from regrasp_mjx import cmdline
 from regrasp_mjx.io import FileFormatError, atomic_write_json
 
 FORMAT = "regrasp_mjx.camera"
@@ -125,7 +126,7 @@ class CameraCalibration:
       rms = obj.get("rms_px")
       rms = float("nan") if rms is None else float(rms)
       return cls(K, dist, (size[0], size[1]), rms)
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, OverflowError) as e:  # Overflow: an int too big for a float
       raise CalibrationFileError(f"{where}: {e}") from e
 
   @classmethod
@@ -141,7 +142,7 @@ class CameraCalibration:
       raise CalibrationFileError(f"{where}: unreadable ({type(e).__name__}: {e})") from e
     try:
       obj = json.loads(text)
-    except json.JSONDecodeError as e:
+    except (ValueError, RecursionError) as e:  # ValueError: JSON, an int of 4,300 digits
       raise CalibrationFileError(f"{where}: not valid JSON ({e})") from e
     return cls.from_json(obj, where)
 
@@ -311,6 +312,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   args = ap.parse_args(argv)
   try:
     board = parse_board(args.board)
+    cmdline.check_output(args.out, "--out", "a calibration .json")  # before the work
     res = calibrate_images(
       args.images, board, args.square_mm, fix_k3=not args.k3, min_views=args.min_views
     )

@@ -196,6 +196,12 @@ class MarkerEstimator:
       self.reference_size_mm = float(reference_size_mm)
       self.T_palm_ref = _as_T(reference_T_palm_marker, "reference_T_palm_marker")
     d = cv2.aruco.getPredefinedDictionary(dictionary)
+    n_ids = d.bytesList.shape[0]
+    for what, mid in (("marker_id", marker_id), ("reference_marker_id", reference_marker_id)):
+      if kind == "aruco" and mid is not None and not 0 <= mid < n_ids:
+        raise ValueError(
+          f"{what} must be in [0, {n_ids - 1}] (the ArUco dictionary's ids), got {mid}"
+        )
     params = cv2.aruco.DetectorParameters()
     # Our own refinement follows; the detector's only job is to find and identify the quad.
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE

@@ -341,7 +341,11 @@ def open_camera(
   a bad or unresolvable address raises ValueError naming ``flag``."""
   if spec.startswith("udp:"):
     server = address_arg(spec[4:], flag)
-    return UdpFrameSource(server, clock=clock, bind=bind_address(server, None, flag))
+    bind = bind_address(server, None, flag)
+    try:
+      return UdpFrameSource(server, clock=clock, bind=bind)
+    except OSError as e:
+      raise ValueError(f"{flag} {spec}: cannot bind {bind[0]} ({os_reason(e)})") from None
   src = camera_lib.open_source(spec)
   return ThreadedSource(src, clock=clock, min_interval_s=1.0 / fps if fps else 0.0)
 
@@ -426,7 +430,8 @@ class MarkerSetup:
       raise ValueError(f"marker_size_mm must be a finite number > 0 (mm), got {size!r}")
     set_("marker_size_mm", float(size))
     mid = self.marker_id
-    if not (_is_number(mid) and math.isfinite(mid) and mid == int(mid) and mid >= 0):
+    whole = isinstance(mid, (int, np.integer)) or (_is_number(mid) and float(mid).is_integer())
+    if not (_is_number(mid) and whole and 0 <= mid < 2**31):  # ints of any size: no float()
       raise ValueError(f"marker_id must be an integer >= 0, got {mid!r}")
     set_("marker_id", int(mid))
     if self.kind not in ("aruco", "qr"):
@@ -458,7 +463,7 @@ class MarkerSetup:
       obj = json.loads(pathlib.Path(path).read_text())
     except UnicodeDecodeError as e:
       raise ValueError(f"{where}: not a text JSON file ({e.reason} at byte {e.start})") from e
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, ValueError, RecursionError) as e:  # ValueError: JSON, an int of 4,300 digits
       raise ValueError(f"{where}: {e}") from e
     if not isinstance(obj, dict) or obj.get("format") != MARKER_FORMAT:
       raise ValueError(f"{where}: not a {MARKER_FORMAT} file")
@@ -1468,6 +1473,8 @@ def random_goals(n: int, seed: int, lo: float = 30.0, hi: float = 50.0) -> list[
 
 SEED_STRIDE = 100003
 """Trial i of a run with ``--seed S`` asks the robot for seed ``S * SEED_STRIDE + i`` (a u64)."""
+MAX_TRIALS = 1_000_000
+"""The most trials one run takes (over 5 days of robot time at 0.5 s a trial)."""
 
 
 CONTROLLER_FLAGS = {
@@ -1656,8 +1663,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   # the try; what it opened is closed by `opened` whether the trials run or the input fails.
   opened = contextlib.ExitStack()
   try:
-    if args.trials < 1:  # first: random_goals(-1) would fail with numpy's words, not ours
-      raise ValueError(f"--trials must be >= 1, got {args.trials}")
+    if not 1 <= args.trials <= MAX_TRIALS:  # first: random_goals would fail in numpy's words
+      raise ValueError(f"--trials must be in [1, {MAX_TRIALS:,}], got {args.trials}")
     if not 0 <= args.seed <= ((1 << 64) - args.trials) // SEED_STRIDE:
       raise ValueError(
         f"--seed must be an integer in [0, {((1 << 64) - args.trials) // SEED_STRIDE}] (trial "
@@ -1696,7 +1703,10 @@ def main(argv: Sequence[str] | None = None) -> int:
       raise ValueError(f"--{dest.replace('_', '-')}: {e}" if dest else str(e)) from None
     robot = address_arg(args.robot, "--robot")
     bind = bind_address(robot, args.bind, f"--robot {args.robot}")
-    estimator = setup.estimator(calib)
+    try:
+      estimator = setup.estimator(calib)
+    except ValueError as e:  # the setup's fields against what the estimator can detect
+      raise ValueError(f"marker setup {args.marker or '(the simulated scene)'}: {e}") from None
     imp = _impairments(args)
     wrap = None if imp is None else (lambda s: link.LossySocket(s, imp, args.impair_seed, clock))
     receiver = protocol.Receiver(
@@ -1705,9 +1715,13 @@ def main(argv: Sequence[str] | None = None) -> int:
       clock_offset_s=offset,
       clock=clock,
     )
-    ep = opened.enter_context(
-      link.UdpEndpoint(bind, peer=robot, receiver=receiver, wrap=wrap, clock=clock)
-    )
+    try:
+      ep = opened.enter_context(
+        link.UdpEndpoint(bind, peer=robot, receiver=receiver, wrap=wrap, clock=clock)
+      )
+    except OSError as e:  # EADDRNOTAVAIL (not this host's address), EADDRINUSE (a taken port)
+      where = f"--bind {args.bind}" if args.bind else f"--robot {args.robot} (from {bind[0]})"
+      raise ValueError(f"{where}: cannot bind ({os_reason(e)})") from None
     cam = open_camera(args.camera, clock=clock, fps=args.camera_fps, flag="--camera")
     opened.callback(cam.close)
     if isinstance(cam, UdpFrameSource) and offset is not None:

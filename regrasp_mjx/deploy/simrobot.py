@@ -727,6 +727,8 @@ def _check_flags(args) -> None:
       raise ValueError(f"{flag} must be in [0, 65535], got {port}")
   if not 0 <= args.frame_loss <= 1:
     raise ValueError(f"--frame-loss must be a probability in [0, 1], got {args.frame_loss}")
+  if not 0 <= args.seed < 2**63:  # numpy's generators take non-negative seeds (seed + 2 is used)
+    raise ValueError(f"--seed must be an integer in [0, 2**63), got {args.seed}")
   for flag, v, low in (
     ("--camera-fps", args.camera_fps, ">"),
     ("--command-timeout-s", args.command_timeout_s, ">"),
