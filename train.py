@@ -182,7 +182,9 @@ def main(argv=None) -> int:
   )
   total = time.perf_counter() - _START
   print(
-    f"compile {res.compile_s:.1f} s, training {res.train_s:.1f} s, evaluation {res.eval_s:.1f} s"
+    f"compile {res.compile_s:.1f} s, training {res.train_s - res.resumed_train_s:.1f} s"
+    + (f" (and {res.resumed_train_s:.1f} s before the resume)" if res.resumed_train_s else "")
+    + f", evaluation {res.eval_s:.1f} s"
     + (f" ({res.overlap_s:.1f} s of it while compiling)" if res.overlap_s >= 0.05 else "")
     + f", logging, checkpoints and export {res.host_s:.1f} s, total {total:.1f} s "
     f"(start-up {total - res.wall_s:.1f} s, set-up {res.setup_s:.1f} s, "

@@ -10,6 +10,7 @@ favour of the newest valid one.
 
 from __future__ import annotations
 
+import math
 import pathlib
 import re
 import sys
@@ -107,6 +108,16 @@ def load(path: str | pathlib.Path, template) -> tuple[Any, dict[str, Any]]:
     )
   if type(record.get("epoch")) is not int or record["epoch"] < 0:
     raise CheckpointError(f"checkpoint {path}: epoch {record.get('epoch')!r} is not an integer")
+  train_s = record.get("train_s", 0.0)
+  if type(train_s) not in (int, float) or not math.isfinite(train_s) or train_s < 0:
+    raise CheckpointError(f"checkpoint {path}: train_s {train_s!r} is not a time in seconds")
+  rows = record.get("rows", [])
+  # What a resume reads of each row (run.train): its epoch and seed as integers.
+  ok = isinstance(rows, list) and all(
+    isinstance(r, dict) and type(r.get("epoch")) is int and type(r.get("seed")) is int for r in rows
+  )
+  if not ok:
+    raise CheckpointError(f"checkpoint {path}: rows are not the run's metrics rows")
   leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
   out = []
   for p, t in leaves:

@@ -11,6 +11,8 @@ import json
 import math
 import numbers
 import pathlib
+import types
+import typing
 from typing import Any
 
 from regrasp_mjx import assets
@@ -24,6 +26,58 @@ def _check_finite(obj, names: tuple[str, ...], low: float = 0.0, strict: bool = 
     ok = isinstance(v, numbers.Real) and math.isfinite(v) and (v > low if strict else v >= low)
     if not ok:
       raise ValueError(f"{name} must be a finite number {'>' if strict else '>='} {low:g}, got {v}")
+
+
+def _matches(value: Any, tp: Any) -> bool:
+  """Whether a JSON value fits a field's annotation (an int is a float; a list a tuple)."""
+  args = typing.get_args(tp)
+  if typing.get_origin(tp) in (typing.Union, types.UnionType):
+    return any(_matches(value, a) for a in args)
+  if tp is type(None):
+    return value is None
+  if tp is bool:
+    return isinstance(value, bool)
+  if tp in (int, float):
+    kinds = (int,) if tp is int else (int, float)
+    return isinstance(value, kinds) and not isinstance(value, bool)
+  if tp is str:
+    return isinstance(value, str)
+  if typing.get_origin(tp) is tuple:
+    if not isinstance(value, (list, tuple)):
+      return False
+    if len(args) == 2 and args[1] is Ellipsis:
+      return all(_matches(v, args[0]) for v in value)
+    return len(value) == len(args) and all(map(_matches, value, args))
+  return True  # another annotation: __post_init__ checks it
+
+
+def _from_json(cls, d: Any, where: str):
+  """``cls(**d)`` for a JSON object ``d``: unknown keys and values of the wrong JSON type are a
+  ValueError naming the field (``where``.name), and lists become tuples."""
+  if not isinstance(d, dict):
+    raise ValueError(f"{where} must be a JSON object, got {type(d).__name__}")
+  hints = typing.get_type_hints(cls)
+  unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+  if unknown:
+    raise ValueError(f"unknown {where} fields: {sorted(unknown)}")
+  out = {}
+  for k, v in d.items():
+    tp = hints[k]
+    if dataclasses.is_dataclass(tp):
+      continue  # the caller builds nested configs
+    if not _matches(v, tp):
+      raise ValueError(f"{where}.{k} must be {_type_name(tp)}, got {v!r}")
+    out[k] = tuple(v) if isinstance(v, list) else v
+  return out
+
+
+def _type_name(tp: Any) -> str:
+  return str(tp).replace("typing.", "").replace("<class '", "").replace("'>", "")
+
+
+MAX_SUBSTEPS = 1000
+"""The most physics steps a control step may take (ctrl_dt / sim_dt): a sim_dt typed as 1e-30 is
+refused here, not after minutes of compiling (the paper's task takes 5)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -128,6 +182,11 @@ class EnvConfig:
       raise ValueError(f"unknown palm {self.palm!r}; expected one of {', '.join(assets.PALMS)}")
     _check_finite(self, ("sim_dt", "ctrl_dt"), strict=True)
     ratio = self.ctrl_dt / self.sim_dt
+    if not ratio <= MAX_SUBSTEPS:  # inf too, which round() cannot take
+      raise ValueError(
+        f"ctrl_dt {self.ctrl_dt} / sim_dt {self.sim_dt} = {ratio:g} physics steps a control "
+        f"step, more than {MAX_SUBSTEPS}"
+      )
     if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6:
       raise ValueError(
         f"ctrl_dt {self.ctrl_dt} must be a positive multiple of sim_dt {self.sim_dt}"
@@ -230,16 +289,8 @@ class EnvConfig:
 
   @classmethod
   def from_dict(cls, d: dict[str, Any]) -> EnvConfig:
-    """Inverse of to_dict; unknown keys raise ValueError naming them."""
-    fields = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - fields
-    if unknown:
-      raise ValueError(f"unknown EnvConfig fields: {sorted(unknown)}")
-    d = dict(d)
-    for k in ("friction_range", "mass_range_g", "static_friction_ratio_range"):
-      if d.get(k) is not None:
-        d[k] = tuple(d[k])
-    return cls(**d)
+    """Inverse of to_dict; unknown keys and mistyped values raise ValueError naming them."""
+    return cls(**_from_json(cls, d, "EnvConfig"))
 
 
 POLICY_HEADS = ("categorical", "gaussian")
@@ -297,8 +348,8 @@ class NetConfig:
       raise ValueError(
         f"unknown policy_head {self.policy_head!r}; expected one of {', '.join(POLICY_HEADS)}"
       )
-    if self.obs_clip is not None and not self.obs_clip >= 0:
-      raise ValueError(f"obs_clip must be >= 0, got {self.obs_clip}")
+    if self.obs_clip is not None and not 0 <= self.obs_clip <= 3.4e38:  # float32's, and finite
+      raise ValueError(f"obs_clip must be a finite number >= 0, got {self.obs_clip}")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -431,6 +482,8 @@ class TrainConfig:
   def __post_init__(self):
     if self.algo not in ALGOS:
       raise ValueError(f"unknown algo {self.algo!r}; expected one of {', '.join(ALGOS)}")
+    if self.preset not in ("cpu", "gpu", "paper"):
+      raise ValueError(f"unknown preset {self.preset!r}; expected cpu, gpu or paper")
     if self.algo == "bc" and self.net.policy_head != "categorical":
       raise ValueError(
         f"net.policy_head {self.net.policy_head!r} is for ppo and gail; bc fits the "
@@ -451,6 +504,8 @@ class TrainConfig:
       if getattr(self, name) < 1:
         raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
     _check_finite(self, ("checkpoint_every_s",))
+    if not 0 <= self.seed < 2**31 - 1_000_003 - self.seeds:  # PRNG keys of seed + i, eval's too
+      raise ValueError(f"seed must be in [0, {2**31 - 1_000_003 - self.seeds}), got {self.seed}")
     if self.max_episodes < 0 or not 0 <= self.target_success <= 1:
       raise ValueError(
         f"need max_episodes >= 0 and 0 <= target_success <= 1, got {self.max_episodes}, {self.target_success}"
@@ -544,8 +599,8 @@ class TrainConfig:
 
   @classmethod
   def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-    """Inverse of to_dict (checks unknown keys)."""
-    d = dict(d)
+    """Inverse of to_dict; unknown keys and mistyped values raise ValueError naming them."""
+    out = _from_json(cls, d, "TrainConfig")
     subs = {
       "env": EnvConfig,
       "net": NetConfig,
@@ -553,25 +608,10 @@ class TrainConfig:
       "gail": GAILConfig,
       "bc": BCConfig,
     }
-    fields = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - fields
-    if unknown:
-      raise ValueError(f"unknown TrainConfig fields: {sorted(unknown)}")
     for k, sub in subs.items():
       if k in d:
-        if sub is EnvConfig:
-          d[k] = EnvConfig.from_dict(d[k])
-        else:
-          sd = dict(d[k])
-          sub_fields = {f.name for f in dataclasses.fields(sub)}
-          bad = set(sd) - sub_fields
-          if bad:
-            raise ValueError(f"unknown {k} fields: {sorted(bad)}")
-          for kk, vv in sd.items():
-            if isinstance(vv, list):
-              sd[kk] = tuple(vv)
-          d[k] = sub(**sd)
-    return cls(**d)
+        out[k] = sub(**_from_json(sub, d[k], k))
+    return cls(**out)
 
 
 PRESETS = {"cpu": TrainConfig.cpu, "gpu": TrainConfig.gpu, "paper": TrainConfig.paper}

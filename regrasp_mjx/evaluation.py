@@ -305,8 +305,9 @@ def _policy_file(path: pathlib.Path, name: str) -> Policy:
 def _checkpoint(path: pathlib.Path, name: str) -> Policy:
   from regrasp_mjx import export, run
 
-  cfg, ts, ckpt = run.load_run_state(path)
-  host = jax.device_get(ts)
+  saved = run.load_run_state(path)
+  cfg, ckpt = saved.cfg, saved.path
+  host = jax.device_get(saved.state)
   one = jax.tree.map(lambda x: x[0], host)  # seed 0, as the run's own policy.npz
   return policy_from_arrays(
     name,

@@ -9,6 +9,7 @@ docstring). ONNX export is not provided: the numpy file is the deployment format
 from __future__ import annotations
 
 import json
+import math
 import pathlib
 import sys
 
@@ -86,20 +87,31 @@ def main(argv=None) -> int:
       raise ValueError(f"{args.source}: no such run folder or checkpoint")
     if args.source.is_dir() and not (args.source / "config.json").is_file():
       raise ValueError(f"{args.source}: no config.json; not a regrasp_mjx run folder")
+    src = args.source.resolve()
+    ckpts = (src if src.is_dir() else src.parent.parent) / "checkpoints"
+    if args.out.resolve().parent == ckpts:  # the source itself, or a file resume would read
+      raise ValueError(f"--out {args.out}: inside the run's {ckpts}, which holds its checkpoints")
     from regrasp_mjx import run
 
-    cfg, ts, ckpt = run.load_run_state(args.source)
-    if not 0 <= args.seed_index < cfg.seeds:
-      raise ValueError(
-        f"--seed-index {args.seed_index} out of range: the run has {cfg.seeds} seeds"
-      )
+    saved = run.load_run_state(args.source)
+    cfg, s = saved.cfg, args.seed_index
+    if not 0 <= s < cfg.seeds:
+      raise ValueError(f"--seed-index {s} out of range: the run has {cfg.seeds} seeds")
     import jax
 
-    one = jax.tree.map(lambda x: x[args.seed_index], ts)
-    export_policy(
-      args.out, cfg, one.policy_params, one.normalizer, args.seed_index, {"checkpoint": str(ckpt)}
-    )
-    print(f"wrote {args.out} from {ckpt}")
+    one = jax.tree.map(lambda x: x[s], saved.state)
+    # What run.train's own export records, from the checkpoint (its rows, the machine it names).
+    rows = [r for r in saved.record.get("rows", []) if r.get("seed") == s]
+    evals = [r["eval/success"] for r in rows if not math.isnan(r.get("eval/success", math.nan))]
+    extra = {"checkpoint": str(saved.path), "epochs": int(saved.record.get("epoch", 0))}
+    if evals:
+      extra["eval_success"] = evals[-1]
+    if saved.demos is not None:
+      extra["demos"] = saved.demos
+    if "trained_on" in saved.record:
+      extra["trained_on"] = saved.record["trained_on"]
+    export_policy(args.out, cfg, one.policy_params, one.normalizer, s, extra)
+    print(f"wrote {args.out} from {saved.path}")
     return 0
   except (ValueError, OSError, json.JSONDecodeError) as e:
     print(f"error: {e}", file=sys.stderr)

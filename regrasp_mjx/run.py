@@ -16,7 +16,7 @@ import pathlib
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -71,7 +71,7 @@ class RunResult:
   """Seconds from the start of compiling until the epoch and the evaluation had both compiled
   (0 where this process had compiled them already)."""
   train_s: float
-  """Seconds in the compiled epochs (results on the host)."""
+  """Seconds in the compiled epochs (results on the host), a resumed run's earlier ones too."""
   wall_s: float
   time_to_target_s: float | None
   steps_to_target: float | None
@@ -91,6 +91,8 @@ class RunResult:
   """The part of the epoch-0 evaluation that ran while the epoch was still compiling, so counted
   in both ``compile_s`` and ``eval_s``: the timed parts less this add up to ``wall_s`` (less the
   untimed gaps)."""
+  resumed_train_s: float = 0.0
+  """The part of ``train_s`` trained before a resume (by earlier processes)."""
 
 
 def compile_fns(trainer: training.Trainer, state, meanwhile=None):
@@ -148,9 +150,23 @@ def compile_fns(trainer: training.Trainer, state, meanwhile=None):
   return epoch, evaluate, extra, max(done) - t0
 
 
-def load_run_state(source: str | pathlib.Path):
-  """(cfg, state, checkpoint path) from a run folder (newest valid checkpoint) or a file."""
-  source = pathlib.Path(source)
+class RunState(NamedTuple):
+  """A run's saved state, as ``load_run_state`` finds it."""
+
+  cfg: TrainConfig
+  state: Any
+  """The training state, [seeds, ...]."""
+  path: pathlib.Path
+  """The checkpoint it came from."""
+  record: dict
+  """The checkpoint's record: epoch, train_s, rows, config (and trained_on, since 2026-12-22)."""
+  demos: dict | None
+  """The demonstrations the run learns from (``DemosSource.to_dict``), None for PPO."""
+
+
+def load_run_state(source: str | pathlib.Path) -> RunState:
+  """A run's state from a run folder (newest valid checkpoint) or a checkpoint file."""
+  source = pathlib.Path(source).resolve()  # a bare ckpt_N.npz has its run two folders up
   if not source.exists():
     raise ValueError(f"{source}: no such run folder or checkpoint")
   run_dir = source if source.is_dir() else source.parent.parent
@@ -169,11 +185,12 @@ def load_run_state(source: str | pathlib.Path):
     found = checkpoint.load_latest(run_dir / "checkpoints", template)
     if found is None:
       raise ValueError(f"{run_dir}: no valid checkpoint in {run_dir / 'checkpoints'}")
-    ts, _, path = found
+    ts, record, path = found
   else:
-    ts, _ = checkpoint.load(source, template)
+    ts, record = checkpoint.load(source, template)
     path = source
-  return cfg, ts, path
+  demos = trainer.demos.to_dict() if trainer.demos is not None else None
+  return RunState(cfg, ts, path, record, demos)
 
 
 def _scalar_rows(epoch: int, metrics: dict[str, np.ndarray], seeds: int, extra: dict) -> list[dict]:
@@ -185,6 +202,36 @@ def _scalar_rows(epoch: int, metrics: dict[str, np.ndarray], seeds: int, extra: 
         row[k] = float(np.asarray(metrics[k])[s])
     rows.append(row)
   return rows
+
+
+def _check_resume(record: dict, cfg: TrainConfig, trainer, path: pathlib.Path) -> None:
+  """ValueError when resuming from ``path`` would not continue the same run: fewer epochs asked
+  for than it has trained, or other demonstrations than it trained on (checkpoints since
+  2026-12-22 name theirs)."""
+  if record["epoch"] > cfg.epochs:
+    raise ValueError(f"--epochs {cfg.epochs}: {path} has trained {record['epoch']} epochs already")
+  saved = record.get("demos")
+  if saved and trainer.demos is not None and saved.get("sha256") != trainer.demos.sha256:
+    raise ValueError(
+      f"demonstrations {trainer.demos.path} (SHA-256 {trainer.demos.sha256[:12]}...) are not the "
+      f"ones {path} trained on ({saved.get('path')}, {str(saved.get('sha256'))[:12]}...); a "
+      "resume would not continue the same run"
+    )
+
+
+def _stopped(rows: list[dict], cfg: TrainConfig, epoch: int) -> str:
+  """Why a run whose newest checkpoint is at ``epoch`` had stopped there before its last epoch
+  (max_episodes or target_success reached), "" when it had not."""
+  last = [r for r in rows if r["epoch"] == epoch]
+  if not last:
+    return ""
+  if cfg.max_episodes and min(r.get("episodes", 0.0) for r in last) >= cfg.max_episodes:
+    return f"max_episodes {cfg.max_episodes}"
+  evals = [r.get("eval/success", math.nan) for r in last]
+  if cfg.target_success and not any(map(math.isnan, evals)):
+    if float(np.mean(evals)) >= cfg.target_success:
+      return f"target_success {cfg.target_success}"
+  return ""
 
 
 def _last_eval(rows: list[dict], seeds: int) -> list[float]:
@@ -261,6 +308,12 @@ def train(
   backend_s = time.perf_counter() - wall0
   run_dir = pathlib.Path(out_dir)
   ckpt_dir = run_dir / "checkpoints"
+  n_dev = jax.local_device_count()
+  if n_dev > 1 and cfg.num_envs % n_dev:  # before the run folder: nothing is left behind
+    raise ValueError(
+      f"num_envs {cfg.num_envs} is not divisible by the {n_dev} local devices the environments "
+      "are sharded over"
+    )
   trainer = training.make_trainer(cfg)  # validates the demonstrations before any compilation
   if trainer.demos is not None and trainer.demos.env_differences:
     log(
@@ -269,9 +322,6 @@ def train(
     )
   init = training.jit_init(trainer)
   template = init.eval_shape(training.seed_keys(cfg))  # traced once, for init's call too
-  run_dir.mkdir(parents=True, exist_ok=True)
-  io.atomic_write_json(run_dir / "config.json", cfg.to_dict())
-
   start_epoch, rows, train_s = 0, [], 0.0
   found = (
     checkpoint.load_latest(ckpt_dir, template, warn=lambda m: log(f"warning: {m}"))
@@ -280,9 +330,17 @@ def train(
   )
   if found is not None:
     ts, record, path = found
+    _check_resume(record, cfg, trainer, path)  # before config.json changes
+  run_dir.mkdir(parents=True, exist_ok=True)
+  io.atomic_write_json(run_dir / "config.json", cfg.to_dict())
+  stopped = ""
+  if found is not None:
     start_epoch, train_s = int(record["epoch"]), float(record.get("train_s", 0.0))
     rows = [r for r in record.get("rows", []) if r["epoch"] <= start_epoch]
     log(f"resumed from {path} at epoch {start_epoch}")
+    stopped = _stopped(rows, cfg, start_epoch)
+    if stopped:  # a finished run resumed: nothing to train, the policy is exported again
+      log(f"the run had stopped at epoch {start_epoch} ({stopped} reached); nothing to train")
   elif resume:
     # Set aside what did not load, or the new run's checkpoints (lower epochs) would be the ones
     # save() prunes, and the next --resume would start from scratch again.
@@ -291,6 +349,7 @@ def train(
       f"; its {len(aside)} unloadable checkpoint(s) moved to {aside[0].parent}" if aside else ""
     )
     log(f"no valid checkpoint in {ckpt_dir}{moved}; starting from scratch")
+  resumed_train_s = train_s
   # A fresh state (a small program of its own: 3 s of compiling on an H200) is made while the
   # programs compile for the template's shapes, and the untrained policy is evaluated (epoch 0,
   # so every curve starts where learning started) as soon as the evaluation has compiled.
@@ -349,12 +408,13 @@ def train(
       dynamic_ncols=True,
     )
   last_eval = _last_eval(rows, cfg.seeds)  # a resumed run's, from its checkpoint's rows
+  trained_on = _trained_on()  # in each checkpoint, for a policy exported from it later
   host_s = time.perf_counter() - host0
   last_save = time.perf_counter()
   time_to_target = steps_to_target = None
   done = start_epoch  # epochs trained, this process's and before
   try:
-    for epoch in range(start_epoch, cfg.epochs):
+    for epoch in range(start_epoch, start_epoch if stopped else cfg.epochs):
       t0 = time.perf_counter()
       ts, m = epoch_fn(ts)
       m = jax.device_get(m)
@@ -403,9 +463,10 @@ def train(
       stop = reached or out_of_episodes
       if stop or done == cfg.epochs or time.perf_counter() - last_save >= cfg.checkpoint_every_s:
         try:
-          checkpoint.save(
-            ckpt_dir, epoch + 1, ts, {"train_s": train_s, "rows": rows, "config": cfg.to_dict()}
-          )
+          record = {"train_s": train_s, "rows": rows, "config": cfg.to_dict()}
+          if trainer.demos is not None:
+            record["demos"] = trainer.demos.to_dict()
+          checkpoint.save(ckpt_dir, epoch + 1, ts, {**record, "trained_on": trained_on})
         except OSError as e:  # disk full, I/O error: the previous checkpoint is intact
           raise TrainingError(
             f"cannot write checkpoint {e.filename or ckpt_dir}: {e.strerror or e}; "
@@ -434,7 +495,6 @@ def train(
   from regrasp_mjx.export import export_policy
 
   host = jax.device_get(ts)
-  trained_on = _trained_on()
   for s in range(cfg.seeds):
     one = jax.tree.map(lambda x, s=s: x[s], host)
     extra = {"eval_success": last_eval[s], "epochs": done, "trained_on": trained_on}
@@ -458,6 +518,7 @@ def train(
     setup_s=setup_s,
     backend_s=backend_s,
     overlap_s=overlap_s,
+    resumed_train_s=resumed_train_s,
   )
 
 

@@ -75,19 +75,39 @@ def test_export_cli_from_a_checkpoint(tmp_path):
   from regrasp_mjx import io
 
   io.atomic_write_json(run_dir / "config.json", cfg.to_dict())
-  checkpoint.save(run_dir / "checkpoints", 1, ts, {"train_s": 0.0})
+  rows = [{"epoch": 1, "seed": 0, "eval/success": 0.75}]
+  trained_on = {"backend": "cpu", "device": "test"}
+  record = {"train_s": 0.0, "rows": rows, "trained_on": trained_on}
+  checkpoint.save(run_dir / "checkpoints", 1, ts, record)
   out = tmp_path / "exported.npz"
+  # A bare checkpoint name, from inside the checkpoints folder: its run is two folders up.
   r = subprocess.run(
-    [sys.executable, "-m", "regrasp_mjx.export", str(run_dir), "--out", str(out)],
+    [sys.executable, "-m", "regrasp_mjx.export", "ckpt_000001.npz", "--out", str(out)],
     capture_output=True,
     text=True,
     timeout=300,
+    cwd=run_dir / "checkpoints",
   )
   assert r.returncode == 0, r.stderr
   pol = load_policy(out)
   one = jax.tree.map(lambda x: x[0], ts)
   w0 = np.asarray(one.policy_params["params"]["hidden_0"]["kernel"])
   np.testing.assert_array_equal(pol._w[0], w0.astype(np.float64))
+  # What the run's own export records: its demonstrations, epochs, evaluation and machine.
+  meta = pol.metadata
+  assert meta["demos"]["sha256"] == training.make_trainer(cfg).demos.to_dict()["sha256"]
+  assert (meta["epochs"], meta["eval_success"], meta["trained_on"]) == (1, 0.75, trained_on)
+  # Writing over the source (or anything resume reads) is refused, and the checkpoint stays.
+  ckpt = run_dir / "checkpoints" / "ckpt_000001.npz"
+  before = ckpt.read_bytes()
+  r = subprocess.run(
+    [sys.executable, "-m", "regrasp_mjx.export", str(ckpt), "--out", str(ckpt)],
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
+  assert r.returncode == 2 and "which holds its checkpoints" in r.stderr, r.stderr
+  assert ckpt.read_bytes() == before
   r = subprocess.run(
     [sys.executable, "-m", "regrasp_mjx.export", str(tmp_path / "none"), "--out", str(out)],
     capture_output=True,

@@ -1,6 +1,7 @@
 """The paper's MDP on hand-built values: reward, termination, observation, actions, goals."""
 
 import dataclasses
+import json
 
 import jax.numpy as jnp
 import numpy as np
@@ -134,11 +135,42 @@ def test_finger_ramp():
     ({"tilt_shaping": -1.0}, "tilt_shaping"),
     ({"shaping_discount": 0.0}, "shaping_discount"),
     ({"solver_tolerance": -1e-6}, "solver_tolerance"),
+    # round() of an infinite ratio raised OverflowError, a huge finite one compiled for minutes
+    ({"ctrl_dt": 1e300, "sim_dt": 1e-300}, r"= inf physics steps a control step, more than 1000"),
+    ({"sim_dt": 1e-30}, r"= 2e\+28 physics steps a control step, more than 1000"),
   ],
 )
 def test_config_rejects_bad_values(kwargs, msg):
   with pytest.raises(ValueError, match=msg):
     EnvConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+  "d, msg",
+  [
+    ({"epochs": 2.5}, r"TrainConfig.epochs must be int, got 2.5"),
+    ({"seeds": 1.0}, r"TrainConfig.seeds must be int, got 1.0"),
+    ({"preset": "nonsense"}, "unknown preset 'nonsense'"),
+    ({"seed": 2**63}, r"seed must be in \[0, 2146483644\), got 9223372036854775808"),
+    ({"net": {"policy_hidden": [128.7]}}, r"net.policy_hidden must be tuple\[int, ...\]"),
+    ({"net": {"obs_clip": 1e39}}, "obs_clip must be a finite number >= 0, got 1e"),
+    ({"env": {"obs_velocities": "yes"}}, "env.obs_velocities must be bool, got 'yes'"),
+    ({"env": {"friction_range": [0.1]}}, r"env.friction_range must be tuple\[float, float\]"),
+    ({"ppo": 3}, "ppo must be a JSON object, got int"),
+    ({"bogus": 1}, r"unknown TrainConfig fields: \['bogus'\]"),
+  ],
+)
+def test_run_config_json_rejects_mistyped_fields(d, msg):
+  # A run's config.json (TrainConfig.from_dict): a float where an int belongs had passed and
+  # failed deep inside training; each field's JSON type is checked and named.
+  from regrasp_mjx.config import TrainConfig
+
+  with pytest.raises(ValueError, match=msg):
+    TrainConfig.from_dict(d)
+  # What to_dict writes comes back as it was (ints where floats belong are floats' values).
+  cfg = TrainConfig.gpu()
+  assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+  assert TrainConfig.from_dict({"ppo": {"learning_rate": 1}}).ppo.learning_rate == 1.0
 
 
 def test_solver_settings_reach_the_model():

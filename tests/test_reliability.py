@@ -228,6 +228,28 @@ def test_temporary_files_are_never_loaded(tmp_path, loader):
   assert str(tmp) in str(e.value)
 
 
+@pytest.mark.parametrize(
+  "record, msg",
+  [
+    ({"rows": [0]}, "rows are not the run's metrics rows"),
+    ({"rows": [{"epoch": "1", "seed": 0}]}, "rows are not the run's metrics rows"),
+    ({"train_s": "soon"}, "train_s 'soon' is not a time in seconds"),
+    ({"train_s": -1.0}, "train_s -1.0 is not a time in seconds"),
+  ],
+)
+def test_a_record_resume_cannot_read_is_a_corrupt_checkpoint(tmp_path, record, msg):
+  # Well-formed JSON a resume would fail on (TypeError deep in run.train): the checkpoint is
+  # refused like a damaged one, and the newest valid one is used instead.
+  directory = tmp_path / "checkpoints"
+  _save_checkpoint(directory, 1)
+  bad = checkpoint.save(directory, 2, make_state(2), record, keep=10)
+  with pytest.raises(checkpoint.CheckpointError, match=msg):
+    checkpoint.load(bad, make_state(0))
+  warnings = []
+  _, got, path = checkpoint.load_latest(directory, make_state(0), warnings.append)
+  assert path.name == "ckpt_000001.npz" and got["epoch"] == 1 and len(warnings) == 1
+
+
 @pytest.mark.parametrize("garbage", sorted(GARBAGE))
 def test_resume_falls_back_to_the_newest_valid_checkpoint(tmp_path, garbage):
   directory = tmp_path / "checkpoints"
@@ -706,7 +728,7 @@ def test_run_folder_loaders_refuse_pickles(fault_run, tmp_path):
   shutil.copytree(out, folder)
   planted = folder / "checkpoints" / "ckpt_000009.npz"
   planted.write_bytes(pickle.dumps(_Touch(marker)))
-  _, _, path = run.load_run_state(folder)  # warns about ckpt_000009 and falls back
+  path = run.load_run_state(folder).path  # warns about ckpt_000009 and falls back
   assert path.name == "ckpt_000002.npz"
   with pytest.raises(ValueError, match="a pickle, refused"):
     evaluation.load_policy(str(planted))

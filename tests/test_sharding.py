@@ -84,3 +84,21 @@ def test_four_devices_match_one(tmp_path, request):
           a["epoch"],
           k,
         )
+
+
+def test_an_environment_count_the_devices_cannot_split_is_refused(tmp_path):
+  # 6 environments over 4 devices: jax's sharding error had named neither --num-envs nor what
+  # it needs, after config.json was written (so the same --out was then refused as not empty).
+  env = dict(os.environ, JAX_PLATFORMS="cpu")
+  env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4"
+  out = tmp_path / "run"
+  train = pathlib.Path(__file__).resolve().parent.parent / "train.py"
+  argv = [sys.executable, str(train), "--num-envs", "6", "--ppo.num-minibatches", "2"]
+  r = subprocess.run(
+    [*argv, "--out", str(out), "--no-progress"], env=env, capture_output=True, text=True
+  )
+  assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+  assert r.stderr.strip() == (
+    "error: num_envs 6 is not divisible by the 4 local devices the environments are sharded over"
+  )
+  assert not out.exists() or not any(out.iterdir())

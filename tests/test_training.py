@@ -149,6 +149,18 @@ def test_resume_equals_uninterrupted(tmp_path):
   meta = load_policy(tmp_path / "b" / "policy_seed1.npz").metadata
   assert (meta["epochs"], meta["eval_success"]) == (2, last[1])
   assert len(_rows(tmp_path / "b" / "metrics.csv")) == len(b)
+  # A resume that would not continue the same run is refused before config.json changes: fewer
+  # epochs than it has trained, or other demonstrations than its checkpoint names.
+  before = (tmp_path / "b" / "config.json").read_bytes()
+  quiet = dict(resume=True, progress=False, log=lambda *_: None)
+  with pytest.raises(ValueError, match=r"--epochs 1: .*ckpt_000002.npz has trained 2 epochs"):
+    run.train(dataclasses.replace(cfg, epochs=1), tmp_path / "b", **quiet)
+  d = demos.load(demos.DEFAULT_DEMOS)
+  copy = dataclasses.replace(d, metadata={**d.metadata, "note": "another recording"})
+  other = demos.save(tmp_path / "other.npz", copy)
+  with pytest.raises(ValueError, match=r"other.npz .* are not the ones .* trained on"):
+    run.train(dataclasses.replace(cfg, demos=str(other)), tmp_path / "b", **quiet)
+  assert (tmp_path / "b" / "config.json").read_bytes() == before
 
 
 def test_max_episodes_stop_evaluates_the_policy_it_exports(tmp_path):
@@ -161,6 +173,13 @@ def test_max_episodes_stop_evaluates_the_policy_it_exports(tmp_path):
   stopped = [float(r["eval/success"]) for r in rows if r["epoch"] == "1"]
   assert res.eval_success == stopped
   assert load_policy(tmp_path / "policy.npz").metadata["eval_success"] == stopped[0]
+  # Resumed, the stopped run stays stopped: it had trained one more epoch and checkpoint.
+  said = []
+  res = run.train(cfg, tmp_path, resume=True, progress=False, log=said.append)
+  assert res.epochs == 1 and res.eval_success == stopped and res.train_s == res.resumed_train_s
+  assert len(_rows(tmp_path / "metrics.csv")) == len(rows)
+  assert [p.name for p in (tmp_path / "checkpoints").glob("ckpt_*.npz")] == ["ckpt_000001.npz"]
+  assert "the run had stopped at epoch 1 (max_episodes 1 reached); nothing to train" in said
 
 
 def test_compile_fns_calls_meanwhile_once_and_returns_its_result(monkeypatch):
@@ -232,7 +251,7 @@ def test_corrupt_checkpoint_falls_back(tmp_path, capsys):
     (["--object", "anvil"], "unknown object 'anvil'"),
     (["--friction", "0.5", "0.1"], "friction_range must satisfy"),
     (["--ppo.discount", "1.5"], "need 0 < discount < 1"),
-    (["--net.obs-clip", "-1"], "obs_clip must be >= 0, got -1.0"),
+    (["--net.obs-clip", "-1"], "obs_clip must be a finite number >= 0, got -1.0"),
     (["--net.policy-head", "beta"], "unknown policy_head 'beta'; expected one of categorical"),
     (["--algo", "bc", "--net.policy-head", "gaussian"], "'gaussian' is for ppo and gail"),
     (["--resume", "nowhere"], "no config.json there"),
