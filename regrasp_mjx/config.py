@@ -218,6 +218,17 @@ class EnvConfig:
     for name in ("settle_steps", "obs_delay_steps", "solver_iterations", "ls_iterations"):
       if getattr(self, name) < 0:
         raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+    if self.c_ls_iterations < 1:
+      raise ValueError(f"c_ls_iterations must be >= 1, got {self.c_ls_iterations}")
+    if self.obs_delay_steps > self.episode_steps:  # each environment holds a line this long
+      raise ValueError(
+        f"obs_delay_steps {self.obs_delay_steps} is longer than an episode ({self.episode_steps})"
+      )
+    if self.goal_max_mm >= self.drop_distance_mm:
+      raise ValueError(
+        f"goal_max_mm {self.goal_max_mm} must be below drop_distance_mm {self.drop_distance_mm}: "
+        "such a goal counts as dropped from the start"
+      )
     _check_finite(
       self,
       (

@@ -232,6 +232,10 @@ class Policy:
   source: str = ""
   ctrl_dt_s: float | None = None
   wrist_step_rad: float | None = None
+  obs_names: tuple[str, ...] | None = None
+  """What a policy file says it observes, in order (None: not recorded)."""
+  actions: tuple[str, ...] | None = None
+  """What a policy file says its three logits choose (None: not recorded)."""
 
   @property
   def obs_dim(self) -> int | None:
@@ -260,6 +264,8 @@ def policy_from_arrays(
   source: str = "",
   ctrl_dt_s: float | None = None,
   wrist_step_rad: float | None = None,
+  obs_names: Sequence[str] | None = None,
+  actions: Sequence[str] | None = None,
 ) -> Policy:
   """An MLP policy from numpy layers and its observation normaliser."""
   layers = tuple(
@@ -279,6 +285,8 @@ def policy_from_arrays(
     source=source,
     ctrl_dt_s=ctrl_dt_s,
     wrist_step_rad=wrist_step_rad,
+    obs_names=None if obs_names is None else tuple(obs_names),
+    actions=None if actions is None else tuple(actions),
   )
 
 
@@ -299,6 +307,8 @@ def _policy_file(path: pathlib.Path, name: str) -> Policy:
     source=str(path),
     ctrl_dt_s=float(meta["ctrl_dt_s"]),
     wrist_step_rad=float(meta["wrist_step_rad"]),
+    obs_names=meta["obs_names"],
+    actions=meta["actions"],
   )
 
 
@@ -412,6 +422,20 @@ def check_policies(policies: Sequence[Policy], cfg: EnvConfig) -> None:
           f"policy {p.name} was trained with {field} {theirs}, the evaluation uses {mine}: "
           "its actions would mean something else"
         )
+    # A file's own words for its inputs and outputs (deploy.run reads the same): another order
+    # would be fed, or act, otherwise than it learnt.
+    if p.obs_names is not None and p.obs_names != cfg.obs_names:
+      raise ValueError(
+        f"policy {p.name} ({p.source}) observes {list(p.obs_names)}, the environment gives "
+        f"{list(cfg.obs_names)}"
+      )
+    step = cfg.wrist_step_rad
+    actions = ("hold", f"+{step} rad", f"-{step} rad")
+    if p.actions is not None and p.actions != actions:
+      raise ValueError(
+        f"policy {p.name} ({p.source}) chooses among {list(p.actions)}, the environment's "
+        f"actions are {list(actions)}"
+      )
 
 
 class PolicyBatch(NamedTuple):

@@ -132,6 +132,8 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (ev + [str(d / "truncated.npz")], "truncated.npz: not a readable .npz"),
     (ev + [str(d / "pickle.npz")], "pickle.npz: a pickle, refused"),
     (ev + [str(POLICY), "--out", text], (text, "is a file, not a folder")),
+    (ev + [str(d / "odd_obs.npz")], "observes ['object_height_mm', 'object_pos_mm'"),
+    (ev + [str(d / "swapped_actions.npz")], "chooses among ['hold', '-0.01 rad', '+0.01 rad']"),
     (ev + [str(POLICY), "--cache", under], below),
     (ev + ["--frobnicate"], "unrecognized arguments: --frobnicate"),
     # python -m regrasp_mjx.export

@@ -138,6 +138,9 @@ def test_finger_ramp():
     # round() of an infinite ratio raised OverflowError, a huge finite one compiled for minutes
     ({"ctrl_dt": 1e300, "sim_dt": 1e-300}, r"= inf physics steps a control step, more than 1000"),
     ({"sim_dt": 1e-30}, r"= 2e\+28 physics steps a control step, more than 1000"),
+    ({"c_ls_iterations": -5}, "c_ls_iterations must be >= 1, got -5"),
+    ({"obs_delay_steps": 100_000}, r"obs_delay_steps 100000 is longer than an episode \(150\)"),
+    ({"goal_max_mm": 1e9}, "goal_max_mm 1000000000.0 must be below drop_distance_mm 200.0"),
   ],
 )
 def test_config_rejects_bad_values(kwargs, msg):
