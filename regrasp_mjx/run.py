@@ -371,12 +371,17 @@ def train(
     )
     # The evaluation ran from evaluated_at - eval_s; the compiling ended at t0 + compile_s.
     overlap_s = max(0.0, min(evaluated_at, t0 + compile_s) - (evaluated_at - eval_s))
+  elif stopped or start_epoch >= cfg.epochs:  # nothing to train: nothing to compile
+    epoch_fn = evaluate = None
+    compile_s, ts = 0.0, training.shard_batch(ts)
   else:
     epoch_fn, evaluate, _, compile_s = compile_fns(trainer, template)
     ts = training.shard_batch(ts)
-  log(
-    f"compiled in {compile_s:.1f} s ({jax.devices()[0].device_kind}, {len(jax.devices())} device(s))"
-  )
+  if epoch_fn is not None:
+    log(
+      f"compiled in {compile_s:.1f} s ({jax.devices()[0].device_kind}, "
+      f"{len(jax.devices())} device(s))"
+    )
   if evaluated_at is not None:
     rows = _scalar_rows(
       0,

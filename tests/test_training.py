@@ -177,6 +177,7 @@ def test_max_episodes_stop_evaluates_the_policy_it_exports(tmp_path):
   said = []
   res = run.train(cfg, tmp_path, resume=True, progress=False, log=said.append)
   assert res.epochs == 1 and res.eval_success == stopped and res.train_s == res.resumed_train_s
+  assert res.compile_s == 0.0 and not any(m.startswith("compiled in") for m in said)
   assert len(_rows(tmp_path / "metrics.csv")) == len(rows)
   assert [p.name for p in (tmp_path / "checkpoints").glob("ckpt_*.npz")] == ["ckpt_000001.npz"]
   assert "the run had stopped at epoch 1 (max_episodes 1 reached); nothing to train" in said
