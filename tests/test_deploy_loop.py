@@ -986,6 +986,38 @@ def test_keyboard_cli_reads_a_pipe():
   assert keys == [(0.01, 0.0), (0.02, 0.0), (0.03, 0.0), (0.03, 1.0)], seen
 
 
+def test_ctrl_c_during_teleop_record_saves_the_kept_episodes(tmp_path):
+  # Ctrl-C had ended the recorder with a KeyboardInterrupt traceback and nothing saved; now it
+  # ends the recording and the episodes kept so far are written.
+  out = tmp_path / "rec.npz"
+  argv = [sys.executable, "-m", "regrasp_mjx.deploy.teleop", "record", "--out", str(out)]
+  proc = subprocess.Popen(
+    [*argv, "--episodes", "5", "--port", "0", "--timeout-s", "60"],
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+    env=ENV,
+  )
+  try:
+    host, port = proc.stdout.readline().split("listening ")[1].strip().rsplit(":", 1)
+    with link.UdpEndpoint(peer=(host, int(port))) as glove:
+      # Neutral starts an episode; a steady tilt slides the object off (or times out): one
+      # episode kept within 3 s, then the interrupt.
+      t0, line = time.monotonic(), ""
+      while time.monotonic() < t0 + 30.0 and not line.startswith("episode 1:"):
+        glove.send(protocol.Glove(0.0 if time.monotonic() < t0 + 0.3 else 0.3))
+        if select.select([proc.stdout], [], [], 0.005)[0]:
+          line = proc.stdout.readline()
+      assert line.startswith("episode 1:"), line
+      proc.send_signal(signal.SIGINT)
+      rest, err = proc.communicate(timeout=30)
+  finally:
+    proc.kill()
+  assert proc.returncode == 0 and "Traceback" not in err, err
+  assert "interrupted: 1 of 5 episodes kept" in rest and f"wrote {out}: 1 episodes" in rest, rest
+  assert demos.load(out).n_episodes == 1
+
+
 # ---------------------------------------------------------------------------------------------
 # Teleoperated demonstrations.
 

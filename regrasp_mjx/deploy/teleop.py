@@ -41,6 +41,7 @@ import math
 import os
 import pathlib
 import select
+import signal
 import sys
 import threading
 from collections.abc import Callable, Sequence
@@ -436,9 +437,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             flush=True,
           )
 
-        eps = rec.record(
-          args.episodes, timeout_s=args.timeout_s, only_success=args.only_success, on_episode=report
-        )
+        # Ctrl-C ends the recording, not the process: the episodes kept so far are saved.
+        stop = threading.Event()
+        previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
+        try:
+          eps = rec.record(
+            args.episodes,
+            timeout_s=args.timeout_s,
+            only_success=args.only_success,
+            on_episode=report,
+            stop=stop,
+          )
+        finally:
+          signal.signal(signal.SIGINT, previous)
+      if stop.is_set():
+        print(f"interrupted: {len(eps)} of {args.episodes} episodes kept", flush=True)
       if not eps:
         raise ValueError("no episodes recorded (is a glove streaming to the port?)")
       save_demos(args.out, eps, cfg)
