@@ -13,21 +13,18 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import platform
 import time
 
 import jax
 import jax.numpy as jnp
 
 
-def build(
-  object_name: str, batch: int, steps: int, palm: str = "pads", sim_dt: float = 0.004
-) -> tuple:
-  """(lowered program, env) of ``steps`` random-action control steps of ``batch`` envs."""
+def make_env(object_name: str = "cuboid", palm: str = "pads", sim_dt: float = 0.004):
+  """The benchmarks' environment: friction 0.1-0.5 and mass 100-200 g drawn per environment."""
   from regrasp_mjx.config import EnvConfig
   from regrasp_mjx.env import RegraspEnv
 
-  env = RegraspEnv(
+  return RegraspEnv(
     EnvConfig(
       object=object_name,
       friction_range=(0.1, 0.5),
@@ -37,16 +34,34 @@ def build(
     )
   )
 
+
+def random_rollout(env, batch: int, steps: int, record):
+  """``run(key) -> (final tasks, [steps, ...] record(tasks, rewards))``: ``batch`` environments
+  reset, then ``steps`` control steps of uniformly random actions in one ``lax.scan``."""
+
   def run(key):
     k_reset, k_act = jax.random.split(key)
     tasks = jax.vmap(env.reset_task)(jax.random.split(k_reset, batch))
 
     def body(t, k):
       a = jax.random.randint(k, (batch,), 0, 3)
-      t, r, d, _ = jax.vmap(env.step_task)(t, a)
-      return t, r.mean()
+      t, r, _, _ = jax.vmap(env.step_task)(t, a)
+      return t, record(t, r)
 
-    t, r = jax.lax.scan(body, tasks, jax.random.split(k_act, steps))
+    return jax.lax.scan(body, tasks, jax.random.split(k_act, steps))
+
+  return run
+
+
+def build(
+  object_name: str, batch: int, steps: int, palm: str = "pads", sim_dt: float = 0.004
+) -> tuple:
+  """(lowered program, env) of ``steps`` random-action control steps of ``batch`` envs."""
+  env = make_env(object_name, palm, sim_dt)
+  rollout = random_rollout(env, batch, steps, lambda t, r: r.mean())
+
+  def run(key):
+    t, r = rollout(key)
     return r.mean() + t.data.qpos.sum() * 0
 
   return jax.jit(run).lower(jax.random.PRNGKey(0)), env
@@ -110,7 +125,6 @@ def main():
   from regrasp_mjx import cmdline, io
 
   cmdline.xla_flags(gpu_compile=False)  # CPU_FLAGS as train.py sets them; XLA's GPU defaults
-  device = jax.devices()[0]
   rows = []
   jobs = [
     (obj, b, palm, float(dt))
@@ -155,13 +169,7 @@ def main():
       except Exception as e:
         rows.append(error_row(job, e))
       print(json.dumps(rows[-1]), flush=True)
-  meta = {
-    "device": str(device.device_kind),
-    "platform": device.platform,
-    "jax": jax.__version__,
-    "python": platform.python_version(),
-    "date": time.strftime("%Y-%m-%d"),
-  }
+  meta = cmdline.bench_meta()
   print(f"\ndevice: {meta['device']} ({meta['platform']}), jax {meta['jax']}")
   print(
     f"{'object':<14}{'physics':<12}{'batch':>10}{'env steps/s':>14}{'physics/s':>14}{'compile s':>11}"

@@ -29,7 +29,7 @@ from regrasp_mjx import mjx_import  # noqa: F401  (first: silences MJX's Warp no
 import argparse
 import json
 import pathlib
-import platform
+import sys
 import time
 
 import jax
@@ -118,21 +118,21 @@ def build(batch: int, steps: int, loop: str):
   The program returns the object's path [T, B] (m) and each control step's last Newton solve's
   iterations [T, B] (the masked loops' count; MJX's own solve leaves 0).
   """
-  from regrasp_mjx.config import EnvConfig
-  from regrasp_mjx.env import RegraspEnv
+  here = str(pathlib.Path(__file__).parent)
+  if here not in sys.path:
+    sys.path.insert(0, here)
+  from sim import make_env, random_rollout  # bench/sim.py
 
-  env = RegraspEnv(EnvConfig(object="cuboid", friction_range=(0.1, 0.5), mass_range_g=(100, 200)))
+  env = make_env()
+  rollout = random_rollout(
+    env,
+    batch,
+    steps,
+    lambda t, _: (t.data.qpos[:, env.ids.object_y_qpos], t.data._impl.solver_niter),
+  )
 
   def run(key):
-    k_reset, k_act = jax.random.split(key)
-    tasks = jax.vmap(env.reset_task)(jax.random.split(k_reset, batch))
-
-    def body(t, k):
-      a = jax.random.randint(k, (batch,), 0, 3)
-      t, _, _, _ = jax.vmap(env.step_task)(t, a)
-      return t, (t.data.qpos[:, env.ids.object_y_qpos], t.data._impl.solver_niter)
-
-    return jax.lax.scan(body, tasks, jax.random.split(k_act, steps))[1]
+    return rollout(key)[1]
 
   # forward.py looks solver.solve up when it is traced, _linesearch _while_loop_scan.
   solver.solve, solver._while_loop_scan = loop_fns(loop)
@@ -200,14 +200,7 @@ def main():
         }
       )
       print(json.dumps(rows[-1]), flush=True)
-  device = jax.devices()[0]
-  meta = {
-    "device": str(device.device_kind),
-    "platform": device.platform,
-    "jax": jax.__version__,
-    "python": platform.python_version(),
-    "date": time.strftime("%Y-%m-%d"),
-  }
+  meta = cmdline.bench_meta()
   if args.out:
     io.atomic_write_json(args.out, {"meta": meta, "rows": rows})
   print(f"\n{meta['device']}, jax {meta['jax']}, {args.steps} steps, fastest of {args.repeats}")

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
-import platform
 import time
 
 WALL0 = time.perf_counter()
@@ -139,11 +138,7 @@ def main() -> None:
   print(f"total wall time {total:.1f} s (imports, environments, {args.repeats} sweeps)")
   if args.out:
     meta = {
-      "device": str(device.device_kind),
-      "platform": device.platform,
-      "jax": jax.__version__,
-      "python": platform.python_version(),
-      "date": time.strftime("%Y-%m-%d"),
+      **cmdline.bench_meta(),
       "cpu_count": os.cpu_count(),
       # A shared machine's other work slows both compile and run: record how busy it was.
       "load_avg_1min_at_end": round(os.getloadavg()[0], 2),

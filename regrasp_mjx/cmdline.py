@@ -64,6 +64,23 @@ def cpu_description() -> str:
   )
 
 
+def bench_meta() -> dict:
+  """What a benchmark's JSON says of where it ran: the first device, its platform, jax's and
+  Python's versions and the date (jax imported here)."""
+  import time
+
+  import jax
+
+  device = jax.devices()[0]
+  return {
+    "device": str(device.device_kind),
+    "platform": device.platform,
+    "jax": jax.__version__,
+    "python": platform.python_version(),
+    "date": time.strftime("%Y-%m-%d"),
+  }
+
+
 def package_versions(names) -> dict:
   """Installed distribution versions by name (None where one is not installed)."""
   from importlib import metadata

@@ -75,6 +75,11 @@ def _type_name(tp: Any) -> str:
   return str(tp).replace("typing.", "").replace("<class '", "").replace("'>", "")
 
 
+EVAL_SEED_OFFSET = 1_000_003
+"""The evaluations' PRNG seed is the run's ``seed`` plus this (the seeds' own are seed + i)."""
+MAX_SEED = 2**31
+"""Seeds, evaluation's included, stay below this (a PRNG key's int32 range)."""
+
 MAX_SUBSTEPS = 1000
 """The most physics steps a control step may take (ctrl_dt / sim_dt): a sim_dt typed as 1e-30 is
 refused here, not after minutes of compiling (the paper's task takes 5)."""
@@ -309,9 +314,6 @@ POLICY_HEADS = ("categorical", "gaussian")
 GAUSSIAN_BIN = 0.5 * math.log(2.0)
 """atanh(1/3): the gaussian head's bin edges, where Brax's tanh(x) crosses +-1/3."""
 
-ACTIONS = ("hold", "+0.01 rad", "-0.01 rad")
-"""The paper's discrete actions; 1 raises the palm's +y end, so the object slides towards -y."""
-
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class NetConfig:
@@ -493,8 +495,8 @@ class TrainConfig:
   def __post_init__(self):
     if self.algo not in ALGOS:
       raise ValueError(f"unknown algo {self.algo!r}; expected one of {', '.join(ALGOS)}")
-    if self.preset not in ("cpu", "gpu", "paper"):
-      raise ValueError(f"unknown preset {self.preset!r}; expected cpu, gpu or paper")
+    if self.preset not in PRESETS:  # defined below the class, in place when one is made
+      raise ValueError(f"unknown preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
     if self.algo == "bc" and self.net.policy_head != "categorical":
       raise ValueError(
         f"net.policy_head {self.net.policy_head!r} is for ppo and gail; bc fits the "
@@ -515,8 +517,9 @@ class TrainConfig:
       if getattr(self, name) < 1:
         raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
     _check_finite(self, ("checkpoint_every_s",))
-    if not 0 <= self.seed < 2**31 - 1_000_003 - self.seeds:  # PRNG keys of seed + i, eval's too
-      raise ValueError(f"seed must be in [0, {2**31 - 1_000_003 - self.seeds}), got {self.seed}")
+    top = MAX_SEED - EVAL_SEED_OFFSET - self.seeds  # seed + i for the seeds, and the evaluation's
+    if not 0 <= self.seed < top:
+      raise ValueError(f"seed must be in [0, {top}), got {self.seed}")
     if self.max_episodes < 0 or not 0 <= self.target_success <= 1:
       raise ValueError(
         f"need max_episodes >= 0 and 0 <= target_success <= 1, got {self.max_episodes}, {self.target_success}"

@@ -429,8 +429,7 @@ def check_policies(policies: Sequence[Policy], cfg: EnvConfig) -> None:
         f"policy {p.name} ({p.source}) observes {list(p.obs_names)}, the environment gives "
         f"{list(cfg.obs_names)}"
       )
-    step = cfg.wrist_step_rad
-    actions = ("hold", f"+{step} rad", f"-{step} rad")
+    actions = tuple(np_policy.action_labels(cfg.wrist_step_rad))
     if p.actions is not None and p.actions != actions:
       raise ValueError(
         f"policy {p.name} ({p.source}) chooses among {list(p.actions)}, the environment's "

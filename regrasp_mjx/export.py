@@ -9,7 +9,6 @@ docstring). ONNX export is not provided: the numpy file is the deployment format
 from __future__ import annotations
 
 import json
-import math
 import pathlib
 import sys
 
@@ -55,7 +54,7 @@ def export_policy(
   meta = {
     "obs_names": obs_names,
     "obs_units": [OBS_UNITS[n] for n in obs_names],
-    "actions": ["hold", f"+{cfg.env.wrist_step_rad} rad", f"-{cfg.env.wrist_step_rad} rad"],
+    "actions": np_policy.action_labels(cfg.env.wrist_step_rad),
     "ctrl_dt_s": cfg.env.ctrl_dt,
     "wrist_step_rad": cfg.env.wrist_step_rad,
     "algo": cfg.algo,
@@ -100,16 +99,10 @@ def main(argv=None) -> int:
     import jax
 
     one = jax.tree.map(lambda x: x[s], saved.state)
-    # What run.train's own export records, from the checkpoint (its rows, the machine it names).
-    rows = [r for r in saved.record.get("rows", []) if r.get("seed") == s]
-    evals = [r["eval/success"] for r in rows if not math.isnan(r.get("eval/success", math.nan))]
-    extra = {"checkpoint": str(saved.path), "epochs": int(saved.record.get("epoch", 0))}
-    if evals:
-      extra["eval_success"] = evals[-1]
-    if saved.demos is not None:
-      extra["demos"] = saved.demos
-    if "trained_on" in saved.record:
-      extra["trained_on"] = saved.record["trained_on"]
+    record = saved.record  # what run.train's own export records, from the checkpoint
+    last_eval = run.last_evals(record.get("rows", []), cfg.seeds)[s]
+    extra = run.policy_metadata(record["epoch"], last_eval, record.get("trained_on"), saved.demos)
+    extra["checkpoint"] = str(saved.path)
     export_policy(args.out, cfg, one.policy_params, one.normalizer, s, extra)
     print(f"wrote {args.out} from {saved.path}")
     return 0

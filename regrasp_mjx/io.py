@@ -131,11 +131,18 @@ def json_to_array(obj) -> np.ndarray:
   return np.frombuffer(json.dumps(obj, sort_keys=True).encode(), dtype=np.uint8).copy()
 
 
+def parse_json(text: str | bytes, what: str, error: type[FileFormatError] = FileFormatError):
+  """``json.loads(text)``; ``error`` naming ``what`` for anything Python's json refuses: bad
+  syntax, bytes that are not UTF-8, an integer of over 4,300 digits (ValueError), nesting too
+  deep to parse (RecursionError)."""
+  try:
+    return json.loads(text.decode() if isinstance(text, bytes) else text)  # bytes: UTF-8 only
+  except (ValueError, RecursionError) as e:  # UnicodeDecodeError and JSONDecodeError included
+    raise error(f"{what}: not valid JSON ({e})") from e
+
+
 def array_to_json(arr: np.ndarray, what: str = "metadata"):
   """Decodes ``json_to_array``; raises FileFormatError on anything else."""
   if arr.dtype != np.uint8 or arr.ndim != 1:
     raise FileFormatError(f"{what}: expected a 1-D uint8 JSON array, got {arr.dtype} {arr.shape}")
-  try:
-    return json.loads(arr.tobytes().decode())
-  except (UnicodeDecodeError, ValueError, RecursionError) as e:  # an int of 4,300 digits too
-    raise FileFormatError(f"{what}: not valid JSON ({e})") from e
+  return parse_json(arr.tobytes(), what)

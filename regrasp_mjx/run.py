@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from regrasp_mjx import checkpoint, cmdline, io, training
-from regrasp_mjx.config import TrainConfig
+from regrasp_mjx.config import EVAL_SEED_OFFSET, TrainConfig
 
 CSV_FIELDS = (
   "epoch",
@@ -159,7 +159,8 @@ class RunState(NamedTuple):
   path: pathlib.Path
   """The checkpoint it came from."""
   record: dict
-  """The checkpoint's record: epoch, train_s, rows, config (and trained_on, since 2026-12-22)."""
+  """The checkpoint's record: epoch, train_s, rows, config (and trained_on and demos, since
+  2026-12-22)."""
   demos: dict | None
   """The demonstrations the run learns from (``DemosSource.to_dict``), None for PPO."""
 
@@ -219,6 +220,21 @@ def _check_resume(record: dict, cfg: TrainConfig, trainer, path: pathlib.Path) -
     )
 
 
+def policy_metadata(
+  epochs: int, eval_success: float, trained_on: dict | None, demos: dict | None
+) -> dict:
+  """What an exported policy records of its run besides its config (``export_policy``'s
+  ``extra``), whether the run exports it or ``python -m regrasp_mjx.export`` does from a
+  checkpoint: epochs trained, the seed's last evaluation, the machine that trained it and the
+  demonstrations it learnt from (when known)."""
+  meta = {"epochs": epochs, "eval_success": eval_success}
+  if trained_on is not None:
+    meta["trained_on"] = trained_on
+  if demos is not None:
+    meta["demos"] = demos
+  return meta
+
+
 def _stopped(rows: list[dict], cfg: TrainConfig, epoch: int) -> str:
   """Why a run whose newest checkpoint is at ``epoch`` had stopped there before its last epoch
   (max_episodes or target_success reached), "" when it had not."""
@@ -234,7 +250,7 @@ def _stopped(rows: list[dict], cfg: TrainConfig, epoch: int) -> str:
   return ""
 
 
-def _last_eval(rows: list[dict], seeds: int) -> list[float]:
+def last_evals(rows: list[dict], seeds: int) -> list[float]:
   """Each seed's latest evaluation success in ``rows`` (NaN where it has none)."""
   last = [math.nan] * seeds
   for r in rows:  # oldest first
@@ -333,13 +349,14 @@ def train(
     _check_resume(record, cfg, trainer, path)  # before config.json changes
   run_dir.mkdir(parents=True, exist_ok=True)
   io.atomic_write_json(run_dir / "config.json", cfg.to_dict())
-  stopped = ""
+  end_epoch = cfg.epochs  # this process trains start_epoch..end_epoch - 1
   if found is not None:
     start_epoch, train_s = int(record["epoch"]), float(record.get("train_s", 0.0))
     rows = [r for r in record.get("rows", []) if r["epoch"] <= start_epoch]
     log(f"resumed from {path} at epoch {start_epoch}")
     stopped = _stopped(rows, cfg, start_epoch)
     if stopped:  # a finished run resumed: nothing to train, the policy is exported again
+      end_epoch = start_epoch
       log(f"the run had stopped at epoch {start_epoch} ({stopped} reached); nothing to train")
   elif resume:
     # Set aside what did not load, or the new run's checkpoints (lower epochs) would be the ones
@@ -353,7 +370,7 @@ def train(
   # A fresh state (a small program of its own: 3 s of compiling on an H200) is made while the
   # programs compile for the template's shapes, and the untrained policy is evaluated (epoch 0,
   # so every curve starts where learning started) as soon as the evaluation has compiled.
-  eval_key = jax.random.PRNGKey(cfg.seed + 1_000_003)
+  eval_key = jax.random.PRNGKey(cfg.seed + EVAL_SEED_OFFSET)
   t0 = time.perf_counter()
   setup_s = t0 - wall0
   eval_s, evaluated_at, overlap_s = 0.0, None, 0.0
@@ -371,11 +388,10 @@ def train(
     )
     # The evaluation ran from evaluated_at - eval_s; the compiling ended at t0 + compile_s.
     overlap_s = max(0.0, min(evaluated_at, t0 + compile_s) - (evaluated_at - eval_s))
-  elif stopped or start_epoch >= cfg.epochs:  # nothing to train: nothing to compile
-    epoch_fn = evaluate = None
-    compile_s, ts = 0.0, training.shard_batch(ts)
-  else:
-    epoch_fn, evaluate, _, compile_s = compile_fns(trainer, template)
+  else:  # a resumed run; one with nothing left to train compiles nothing
+    nothing = (None, None, None, 0.0)
+    todo = start_epoch < end_epoch
+    epoch_fn, evaluate, _, compile_s = compile_fns(trainer, template) if todo else nothing
     ts = training.shard_batch(ts)
   if epoch_fn is not None:
     log(
@@ -412,14 +428,16 @@ def train(
       file=sys.stderr,
       dynamic_ncols=True,
     )
-  last_eval = _last_eval(rows, cfg.seeds)  # a resumed run's, from its checkpoint's rows
-  trained_on = _trained_on()  # in each checkpoint, for a policy exported from it later
+  last_eval = last_evals(rows, cfg.seeds)  # a resumed run's, from its checkpoint's rows
+  # In each checkpoint, for a policy exported from it later (policy_metadata).
+  trained_on = _trained_on()
+  demos = trainer.demos.to_dict() if trainer.demos is not None else None
   host_s = time.perf_counter() - host0
   last_save = time.perf_counter()
   time_to_target = steps_to_target = None
   done = start_epoch  # epochs trained, this process's and before
   try:
-    for epoch in range(start_epoch, start_epoch if stopped else cfg.epochs):
+    for epoch in range(start_epoch, end_epoch):
       t0 = time.perf_counter()
       ts, m = epoch_fn(ts)
       m = jax.device_get(m)
@@ -469,9 +487,10 @@ def train(
       if stop or done == cfg.epochs or time.perf_counter() - last_save >= cfg.checkpoint_every_s:
         try:
           record = {"train_s": train_s, "rows": rows, "config": cfg.to_dict()}
-          if trainer.demos is not None:
-            record["demos"] = trainer.demos.to_dict()
-          checkpoint.save(ckpt_dir, epoch + 1, ts, {**record, "trained_on": trained_on})
+          record["trained_on"] = trained_on
+          if demos is not None:
+            record["demos"] = demos
+          checkpoint.save(ckpt_dir, epoch + 1, ts, record)
         except OSError as e:  # disk full, I/O error: the previous checkpoint is intact
           raise TrainingError(
             f"cannot write checkpoint {e.filename or ckpt_dir}: {e.strerror or e}; "
@@ -502,9 +521,7 @@ def train(
   host = jax.device_get(ts)
   for s in range(cfg.seeds):
     one = jax.tree.map(lambda x, s=s: x[s], host)
-    extra = {"eval_success": last_eval[s], "epochs": done, "trained_on": trained_on}
-    if trainer.demos is not None:
-      extra["demos"] = trainer.demos.to_dict()
+    extra = policy_metadata(done, last_eval[s], trained_on, demos)
     export_policy(run_dir / f"policy_seed{s}.npz", cfg, one.policy_params, one.normalizer, s, extra)
     if s == 0:
       export_policy(run_dir / "policy.npz", cfg, one.policy_params, one.normalizer, s, extra)

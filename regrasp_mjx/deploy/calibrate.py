@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import os
 import pathlib
@@ -26,7 +25,7 @@ import cv2
 import numpy as np
 
 from regrasp_mjx import cmdline
-from regrasp_mjx.io import FileFormatError, atomic_write_json
+from regrasp_mjx.io import FileFormatError, atomic_write_json, parse_json
 
 FORMAT = "regrasp_mjx.camera"
 FORMAT_VERSION = 1
@@ -140,11 +139,7 @@ class CameraCalibration:
       raise CalibrationFileError(f"{where}: no such file") from e
     except (OSError, UnicodeDecodeError) as e:
       raise CalibrationFileError(f"{where}: unreadable ({type(e).__name__}: {e})") from e
-    try:
-      obj = json.loads(text)
-    except (ValueError, RecursionError) as e:  # ValueError: JSON, an int of 4,300 digits
-      raise CalibrationFileError(f"{where}: not valid JSON ({e})") from e
-    return cls.from_json(obj, where)
+    return cls.from_json(parse_json(text, where, CalibrationFileError), where)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -60,6 +60,14 @@ class PolicyFileError(FileFormatError):
   """A policy file (or the arrays about to be saved as one) is malformed; the message says how."""
 
 
+def action_labels(wrist_step_rad: float) -> list[str]:
+  """A policy file's ``actions`` for a wrist step: the paper's three, {0: hold, 1: +step,
+  2: -step} on the wrist servo's target (1 raises the palm's +y end, so the object slides
+  towards -y). The exporter writes them; eval.py and the controller run a file only if its
+  actions are these."""
+  return ["hold", f"+{wrist_step_rad} rad", f"-{wrist_step_rad} rad"]
+
+
 def _check_metadata(meta: Any, obs_dim: int, n_actions: int, where: str) -> dict:
   if not isinstance(meta, dict):
     raise PolicyFileError(f"{where}: metadata must be a JSON object, got {type(meta).__name__}")

@@ -71,7 +71,7 @@ from regrasp_mjx.deploy import camera as camera_lib
 from regrasp_mjx.deploy import link, pd, protocol, slide
 from regrasp_mjx.deploy.calibrate import CameraCalibration
 from regrasp_mjx.deploy.marker import Estimate, MarkerEstimator
-from regrasp_mjx.deploy.policy import NumpyPolicy, load_policy, save_policy
+from regrasp_mjx.deploy.policy import NumpyPolicy, action_labels, load_policy, save_policy
 
 # ---------------------------------------------------------------------------------------------
 # Time.
@@ -460,11 +460,12 @@ class MarkerSetup:
     """Reads ``save``'s file; raises ValueError naming the file and the problem."""
     where = f"marker setup {path}"
     try:
-      obj = json.loads(pathlib.Path(path).read_text())
+      text = pathlib.Path(path).read_text()
     except UnicodeDecodeError as e:
       raise ValueError(f"{where}: not a text JSON file ({e.reason} at byte {e.start})") from e
-    except (OSError, ValueError, RecursionError) as e:  # ValueError: JSON, an int of 4,300 digits
+    except OSError as e:
       raise ValueError(f"{where}: {e}") from e
+    obj = io.parse_json(text, where)
     if not isinstance(obj, dict) or obj.get("format") != MARKER_FORMAT:
       raise ValueError(f"{where}: not a {MARKER_FORMAT} file")
     fields = dataclasses.fields(cls)
@@ -516,8 +517,6 @@ def _numbers(value: Any, name: str, shape: tuple[int, ...]) -> tuple:
 
 _OBS_NAMES = ["wrist_angle_rad", "object_pos_mm", "goal_pos_mm", "distance_mm"]
 _OBS_UNITS = ["rad", "mm", "mm", "mm"]
-# config.ACTIONS, repeated because importing config pulls in the MuJoCo asset loader.
-_ACTIONS = ["hold", "+0.01 rad", "-0.01 rad"]
 
 
 def save_tilt_policy(
@@ -548,7 +547,7 @@ def save_tilt_policy(
   meta = {
     "obs_names": _OBS_NAMES,
     "obs_units": _OBS_UNITS,
-    "actions": _ACTIONS,
+    "actions": action_labels(0.01),
     "ctrl_dt_s": 0.02,
     "wrist_step_rad": 0.01,
     "algo": "hand-built tilt law",
@@ -952,17 +951,19 @@ def predict_mm(mk: _Marker, horizon_s: float, model: str = "velocity") -> float:
   return mk.pos_mm + v * h + 0.5 * a * h * h
 
 
-def check_policy(policy: NumpyPolicy) -> None:
-  """Raises ValueError unless the controller can run ``policy``: it observes only what the
-  controller measures, and its actions are the controller's (0 hold, 1 +step, 2 -step)."""
-  observation_fn(policy.metadata["obs_names"])
+def check_policy(policy: NumpyPolicy) -> Callable[[float, float, float, float, float], np.ndarray]:
+  """``policy``'s ``observation_fn``; ValueError unless the controller can run it: it observes
+  only what the controller measures, and its actions are the controller's
+  (``policy.action_labels``: 0 hold, 1 +step, 2 -step)."""
+  obs = observation_fn(policy.metadata["obs_names"])
   step = float(policy.metadata["wrist_step_rad"])
-  expected = ["hold", f"+{step} rad", f"-{step} rad"]
+  expected = action_labels(step)
   if policy.actions != expected:
     raise ValueError(
       f"the policy's actions are {policy.actions}, the controller's {expected} (wrist_step_rad "
       f"{step}); it cannot run this policy"
     )
+  return obs
 
 
 class _Feedback(NamedTuple):
@@ -1041,8 +1042,7 @@ class Controller:
     self._slide_until = math.inf  # detections captured after this are not fitted (the grip's)
     self.clock = clock or ScaledClock(1.0)
     self.log = log
-    check_policy(policy)
-    self.obs = observation_fn(policy.metadata["obs_names"])
+    self.obs = check_policy(policy)
     self.wrist_step = float(policy.metadata["wrist_step_rad"])
     self.safety = self._new_safety()
     self.counts: dict[str, int] = dict.fromkeys(
@@ -1136,7 +1136,8 @@ class Controller:
       est = self.estimator.estimate(frame.image)
     except (ValueError, cv2.error) as e:  # a malformed frame (wrong size, dtype) is one missed
       self.counts["bad_frames"] += 1
-      self.frame_error = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
+      text = str(e).strip()  # OpenCV's errors are several lines: the last says what failed
+      self.frame_error = text.splitlines()[-1] if text else type(e).__name__
       st[2] += time.perf_counter() - t0
       return
     t2 = time.perf_counter()
