@@ -14,12 +14,13 @@ import time
 
 _START = time.perf_counter()  # before the imports: "total" counts the whole process
 
+import contextlib  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 import pathlib  # noqa: E402
 import sys  # noqa: E402
 
-from regrasp_mjx import cli, cmdline  # noqa: E402
+from regrasp_mjx import cli, cmdline, config, io  # noqa: E402
 from regrasp_mjx.config import ALGOS, PRESETS, TrainConfig  # noqa: E402
 
 DEFAULT_CACHE = pathlib.Path.home() / ".cache" / "regrasp_mjx" / "jax"
@@ -91,12 +92,22 @@ def build_config(args) -> TrainConfig:
   if args.algo:
     ov.setdefault("top", {})["algo"] = args.algo
   env_ov = ov.setdefault("env", {})
-  if args.object:
-    env_ov["object"] = args.object
-  if args.friction:
-    env_ov["friction_range"] = tuple(args.friction)
-  if args.mass:
-    env_ov["mass_range_g"] = tuple(args.mass)
+  shortcuts = (("object", "object", args.object), ("friction", "friction_range", args.friction))
+  shortcuts += (("mass", "mass_range_g", args.mass),)
+  for flag, field, value in shortcuts:
+    if value is None:
+      continue
+    if field in env_ov:
+      raise ValueError(f"--{flag} and --env.{field.replace('_', '-')} set the same field; give one")
+    env_ov[field] = tuple(value) if isinstance(value, list) else value
+  config.check_env_flags(  # so that an error names --friction, not --env.friction-range
+    env_ov.get("object", "cuboid"),
+    [
+      (f"--{flag}", " ".join(f"{v:g}" for v in value), {field: tuple(value)})
+      for flag, field, value in shortcuts[1:]
+      if value is not None
+    ],
+  )
   cfg = PRESETS[args.preset or "cpu"](**({"algo": args.algo} if args.algo else {}))
   return cli.apply(cfg, ov)  # each section's check, its message led by the flag
 
@@ -143,17 +154,24 @@ def main(argv=None) -> int:
       out = args.resume
     else:
       cfg = build_config(args)
-      stamp = time.strftime("%Y%m%d-%H%M%S")
-      out = args.out or pathlib.Path("runs") / f"{cfg.algo}_{cfg.env.object}_{stamp}"
-      cmdline.check_output(out, "--out")
-      if out.exists() and any(out.iterdir()):
-        raise ValueError(f"--out {out} exists and is not empty; use --resume {out} to continue it")
+      out = args.out
+      if out is not None:
+        cmdline.check_output(out, "--out")
+        if out.exists() and any(out.iterdir()):
+          raise ValueError(
+            f"--out {out} exists and is not empty; use --resume {out} to continue it"
+          )
     if cfg.demos and os.path.isdir(cfg.demos):
       raise ValueError(f"--demos {cfg.demos}: is a directory, expected a demonstrations .npz")
     if cfg.demos and not os.path.isfile(cfg.demos):
       raise ValueError(f"--demos {cfg.demos}: no such file")
     cmdline.check_output(args.cache, "--cache")
-  except (ValueError, TypeError, json.JSONDecodeError) as e:
+    if out is None:  # the checks passed: a folder of this run's own (-2, -3: same second)
+      stamp = time.strftime("%Y%m%d-%H%M%S")
+      base = pathlib.Path("runs") / f"{cfg.algo}_{cfg.env.object}_{stamp}"
+      cmdline.check_output(base, "run folder")  # runs/ a file, say
+      out = io.new_folder(base)
+  except (ValueError, TypeError, OSError, json.JSONDecodeError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
 
@@ -173,6 +191,9 @@ def main(argv=None) -> int:
   try:
     res = run.train(cfg, out, resume=args.resume is not None, progress=not args.no_progress)
   except (ValueError, OSError, run.TrainingError) as e:  # OSError: a full disk, say
+    if args.resume is None and args.out is None:  # the default folder made above, if still empty
+      with contextlib.suppress(OSError):
+        out.rmdir()
     print(f"error: {e}", file=sys.stderr)
     return 2
   succ = ", ".join(f"{s:.2f}" for s in res.eval_success)

@@ -125,6 +125,18 @@ def check_output(path, flag: str, expected: str = "") -> None:
     raise ValueError(f"{flag} {path}: {above} is not writable")
 
 
+def available_memory() -> int | None:
+  """Bytes of memory free for this process (Linux: MemAvailable), None where unknown."""
+  try:
+    with open("/proc/meminfo") as f:
+      for line in f:
+        if line.startswith("MemAvailable:"):
+          return int(line.split()[1]) * 1024
+  except (OSError, ValueError, IndexError):
+    pass
+  return None
+
+
 def use_compilation_cache(path: pathlib.Path) -> None:
   """Points JAX's persistent compilation cache at ``path`` (created), for programs that took
   over a second to compile. jax is imported here, not at module level (see above)."""

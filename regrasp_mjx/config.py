@@ -309,6 +309,21 @@ class EnvConfig:
     return cls(**_from_json(cls, d, "EnvConfig"))
 
 
+def check_env_flags(object: str, flags) -> None:
+  """Checks each command-line flag's EnvConfig fields alone, on ``object``, so that an error
+  names the flag that was typed (``--friction 2 1: friction_range must ...``), not the field.
+  ``flags``: ``(flag, text, fields)`` triples, ``text`` what was given (None: not given,
+  skipped). An unknown object is checked first and named without a flag."""
+  EnvConfig(object=object)
+  for flag, text, fields in flags:
+    if text is None:
+      continue
+    try:
+      EnvConfig(object=object, **fields)
+    except ValueError as e:
+      raise ValueError(f"{flag} {text}: {e}") from None
+
+
 POLICY_HEADS = ("categorical", "gaussian")
 """NetConfig.policy_head's choices."""
 GAUSSIAN_BIN = 0.5 * math.log(2.0)

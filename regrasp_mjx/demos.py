@@ -28,7 +28,7 @@ import sys
 import numpy as np
 
 from regrasp_mjx import __version__, assets, cmdline, io
-from regrasp_mjx.config import EnvConfig
+from regrasp_mjx.config import EnvConfig, check_env_flags
 
 SCHEMA_VERSION = 1
 DEFAULT_DEMOS = assets.PROJECT_ROOT / "demos" / "cuboid.npz"
@@ -318,10 +318,18 @@ def main(argv: list[str] | None = None) -> int:
       raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     cmdline.check_output(args.out, "--out", "a demonstrations .npz")
     mu, m = args.friction, args.mass_g
+    friction, mass = (None if v is None else (v, v) for v in (mu, m))
+    check_env_flags(
+      args.object,
+      (
+        ("--friction", mu, {"friction_range": friction}),
+        ("--mass-g", m, {"mass_range_g": mass}),
+      ),
+    )
     cfg = EnvConfig(
       object=args.object,
-      friction_range=None if mu is None else (mu, mu),
-      mass_range_g=None if m is None else (m, m),
+      friction_range=friction,
+      mass_range_g=mass,
       obs_velocities=args.obs_velocities,
     )
     d = record_expert(cfg, args.episodes, args.seed)

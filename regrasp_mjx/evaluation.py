@@ -1048,22 +1048,10 @@ def grid_trials(grid: Grid) -> int:
   return len(grid.settings) * len(grid.objects) * grid.cells_per_object * grid.trials
 
 
-def available_memory() -> int | None:
-  """Bytes of memory free for this process (Linux: MemAvailable), None where unknown."""
-  try:
-    with open("/proc/meminfo") as f:
-      for line in f:
-        if line.startswith("MemAvailable:"):
-          return int(line.split()[1]) * 1024
-  except (OSError, ValueError, IndexError):
-    pass
-  return None
-
-
 def check_host_memory(grid: Grid, n_policies: int, steps: int) -> None:
   """Refuses, before anything runs, a grid whose results would not fit in memory (a typo in
   --trials would otherwise end in the kernel's out-of-memory kill, with nothing said)."""
-  need, free = host_bytes(grid, n_policies, steps), available_memory()
+  need, free = host_bytes(grid, n_policies, steps), cmdline.available_memory()
   if free is not None and need > free:
     raise ValueError(
       f"the grid's {grid_trials(grid):,} trials x {n_policies} policies need about {need / 2**30:.1f} GiB "

@@ -12,6 +12,7 @@ import json
 import os
 import pathlib
 import tempfile
+import typing
 from collections.abc import Mapping
 
 import numpy as np
@@ -46,6 +47,51 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> pathlib.Path:
     raise
   fsync_dir(path.parent)
   return path
+
+
+LOCK_NAME = ".lock"
+
+
+class FolderBusy(ValueError):
+  """Another process holds a folder's lock (``lock_folder``); the message names both."""
+
+
+def lock_folder(folder: str | os.PathLike, what: str = "folder") -> typing.IO:
+  """Takes ``folder``'s exclusive lock (``flock`` on its ``.lock`` file, which records the
+  holder's pid) and returns the open file that holds it: closing it, or this process ending in
+  any way, releases it, so no stale lock outlives a crash. Raises FolderBusy, naming the
+  holder's pid, when another process holds it."""
+  import fcntl
+
+  f = open(pathlib.Path(folder) / LOCK_NAME, "a+")  # noqa: SIM115 (returned open)
+  try:
+    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+  except BlockingIOError:
+    f.seek(0)
+    holder = f.read().strip() or "unknown"
+    f.close()
+    raise FolderBusy(f"{what} {folder}: in use by another process (pid {holder})") from None
+  f.seek(0)
+  f.truncate()
+  f.write(f"{os.getpid()}\n")
+  f.flush()
+  return f
+
+
+def new_folder(base: str | os.PathLike) -> pathlib.Path:
+  """Makes and returns ``base``, or ``base-2``, ``base-3``, ... where it exists: the first name
+  this process made itself (``mkdir`` is atomic), so processes that pick one name at once (a
+  time stamp to the second) each get a folder of their own."""
+  base = pathlib.Path(base)
+  base.parent.mkdir(parents=True, exist_ok=True)
+  for i in range(1, 10_000):
+    path = base if i == 1 else base.with_name(f"{base.name}-{i}")
+    try:
+      path.mkdir()
+      return path
+    except FileExistsError:
+      continue
+  raise FileExistsError(f"{base}: 10,000 folders of this name exist already")
 
 
 def fsync_dir(directory: str | os.PathLike) -> None:

@@ -95,7 +95,52 @@ class RunResult:
   """The part of ``train_s`` trained before a resume (by earlier processes)."""
 
 
-def compile_fns(trainer: training.Trainer, state, meanwhile=None):
+def tree_bytes(tree) -> int:
+  """Bytes of a pytree's arrays (or shape structs)."""
+  return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree))
+
+
+def free_device_bytes() -> int | None:
+  """Bytes one device can still allocate: a GPU's allocator limit less what it holds; on the
+  CPU the host's available memory shared by its devices. None where unknown."""
+  dev = jax.local_devices()[0]
+  if dev.platform == "cpu":
+    free = cmdline.available_memory()
+    return None if free is None else free // jax.local_device_count()
+  stats = getattr(dev, "memory_stats", lambda: None)() or {}
+  if "bytes_limit" not in stats:
+    return None
+  return stats["bytes_limit"] - stats.get("bytes_in_use", 0)
+
+
+def program_bytes(compiled, resident: int) -> int | None:
+  """What a compiled program needs on a device while it runs, by XLA's account: ``resident``
+  bytes held anyway (the training state, which holds its arguments), its outputs less those
+  written over a donated argument, and its temporaries. None where XLA does not say."""
+  try:
+    m = compiled.memory_analysis()
+    return resident + m.output_size_in_bytes - m.alias_size_in_bytes + m.temp_size_in_bytes
+  except (AttributeError, NotImplementedError, TypeError, jax.errors.JaxRuntimeError):
+    return None
+
+
+def check_fits(need: int | None, free: int | None, what: str, cfg: TrainConfig) -> None:
+  """Refuses, naming the flags that size it, a run whose ``what`` needs more than ``free``
+  bytes of a device's memory: it would end in XLA's out-of-memory error (a GPU) or the
+  kernel's out-of-memory kill (the CPU) after compiling, with nothing said."""
+  if need is None or free is None or need <= free:
+    return
+  where = f"{jax.devices()[0].platform.upper()} memory" + (
+    " per device" if jax.local_device_count() > 1 else ""
+  )
+  raise ValueError(
+    f"{what}: {need / 2**30:.2f} GiB of {where} needed, {free / 2**30:.2f} GiB free; use "
+    f"fewer environments (--num-envs {cfg.num_envs}, --eval-envs {cfg.eval_envs}, "
+    f"--seeds {cfg.seeds})"
+  )
+
+
+def compile_fns(trainer: training.Trainer, state, meanwhile=None, free=None):
   """AOT-compiles epoch (donating its state) and evaluate for ``state``'s shapes (arrays or
   shape structs), placed as ``training.shard_batch`` places a state.
 
@@ -107,7 +152,9 @@ def compile_fns(trainer: training.Trainer, state, meanwhile=None):
   untrained policy as soon as the evaluation has compiled, while the epoch may still be compiling
   (on a GPU without autotuning the evaluation compiles first; on the 2-core CPU the epoch does,
   so there nothing changes).
-  Returns (epoch, evaluate, what ``meanwhile`` returned, seconds until both had compiled).
+  ``free``: a device's free bytes; each program is checked against it (``check_fits``) before
+  it runs. Returns (epoch, evaluate, what ``meanwhile`` returned, seconds until both had
+  compiled).
   """
   # Fields that only steer the host loop do not change the programs: runs that differ only in
   # them (a resumed run, a longer one) reuse what this process already compiled.
@@ -132,17 +179,20 @@ def compile_fns(trainer: training.Trainer, state, meanwhile=None):
   cfg = trainer.cfg
   done = []  # when each program finished compiling (perf_counter)
 
-  def compile_timed(lowered):
+  resident = tree_bytes(state) // jax.local_device_count()
+
+  def compile_timed(lowered, what):
     out = lowered.compile()
     done.append(time.perf_counter())
+    check_fits(program_bytes(out, resident), free, what, cfg)
     return out
 
   with ThreadPoolExecutor(2) as pool:
     # The epoch compiles while the evaluation is traced (tracing holds the GIL, XLA does not).
     epoch_fn = training.over_seeds(trainer.epoch, cfg.seeds, cfg.num_envs)
-    epoch = pool.submit(compile_timed, jax.jit(epoch_fn, donate_argnums=0).lower(spec))
+    epoch = pool.submit(compile_timed, jax.jit(epoch_fn, donate_argnums=0).lower(spec), "an epoch")
     evaluate_fn = training.over_seeds(trainer.evaluate, cfg.seeds, cfg.eval_envs)
-    evaluate = pool.submit(compile_timed, jax.jit(evaluate_fn).lower(spec, keys))
+    evaluate = pool.submit(compile_timed, jax.jit(evaluate_fn).lower(spec, keys), "an evaluation")
     if meanwhile is not None:
       extra = meanwhile(evaluate.result)
     epoch, evaluate = epoch.result(), evaluate.result()
@@ -317,12 +367,24 @@ def train(
   progress: bool = True,
   log=print,
 ) -> RunResult:
-  """Trains ``cfg`` into ``out_dir`` (resuming its newest valid checkpoint when ``resume``)."""
+  """Trains ``cfg`` into ``out_dir`` (resuming its newest valid checkpoint when ``resume``).
+
+  The run folder is locked (``io.lock_folder``) from before its checkpoints are read to the
+  return: a second process in the same folder (two ``--resume``, one ``--out`` given twice)
+  is refused, where it would have interleaved checkpoints and logs with the first's."""
+  held = []
+  try:
+    return _train(cfg, pathlib.Path(out_dir), resume, progress, log, held)
+  finally:
+    for f in held:
+      f.close()
+
+
+def _train(cfg, run_dir, resume, progress, log, held) -> RunResult:
   wall0 = time.perf_counter()
   preload = cmdline.preload("tensorboardX", "matplotlib.pyplot", "tqdm")
   cmdline.wait_backend()  # the backend's start (or what train.py's imports left of it), timed apart
   backend_s = time.perf_counter() - wall0
-  run_dir = pathlib.Path(out_dir)
   ckpt_dir = run_dir / "checkpoints"
   n_dev = jax.local_device_count()
   if n_dev > 1 and cfg.num_envs % n_dev:  # before the run folder: nothing is left behind
@@ -338,6 +400,16 @@ def train(
     )
   init = training.jit_init(trainer)
   template = init.eval_shape(training.seed_keys(cfg))  # traced once, for init's call too
+  # Before anything is made: the states alone (training's and the evaluation's environments);
+  # each compiled program is checked against the same figure by XLA's own account.
+  free = free_device_bytes()
+  per_env = tree_bytes(template.env_state) / (cfg.seeds * cfg.num_envs)
+  states = tree_bytes(template) + per_env * cfg.seeds * cfg.eval_envs
+  check_fits(int(states / n_dev), free, "the environments' states alone", cfg)
+  run_dir.mkdir(parents=True, exist_ok=True)
+  held.append(io.lock_folder(run_dir, "run folder"))
+  if not resume and (run_dir / "config.json").exists():  # train.py checks earlier, a race later
+    raise ValueError(f"run folder {run_dir} holds a run already; resume it or use another folder")
   start_epoch, rows, train_s = 0, [], 0.0
   found = (
     checkpoint.load_latest(ckpt_dir, template, warn=lambda m: log(f"warning: {m}"))
@@ -347,7 +419,6 @@ def train(
   if found is not None:
     ts, record, path = found
     _check_resume(record, cfg, trainer, path)  # before config.json changes
-  run_dir.mkdir(parents=True, exist_ok=True)
   io.atomic_write_json(run_dir / "config.json", cfg.to_dict())
   end_epoch = cfg.epochs  # this process trains start_epoch..end_epoch - 1
   if found is not None:
@@ -384,14 +455,16 @@ def train(
       return ts, em, time.perf_counter() - t1, time.perf_counter()
 
     epoch_fn, evaluate, (ts, em, eval_s, evaluated_at), compile_s = compile_fns(
-      trainer, template, fresh_and_evaluated
+      trainer, template, fresh_and_evaluated, free
     )
     # The evaluation ran from evaluated_at - eval_s; the compiling ended at t0 + compile_s.
     overlap_s = max(0.0, min(evaluated_at, t0 + compile_s) - (evaluated_at - eval_s))
   else:  # a resumed run; one with nothing left to train compiles nothing
     nothing = (None, None, None, 0.0)
     todo = start_epoch < end_epoch
-    epoch_fn, evaluate, _, compile_s = compile_fns(trainer, template) if todo else nothing
+    epoch_fn, evaluate, _, compile_s = (
+      compile_fns(trainer, template, free=free) if todo else nothing
+    )
     ts = training.shard_batch(ts)
   if epoch_fn is not None:
     log(

@@ -1,12 +1,14 @@
 """Frame sources: an image folder and a video file read back; bad specs refused clearly."""
 
 import importlib.util
+import time
 
 import cv2
 import numpy as np
 import pytest
 
 from regrasp_mjx.deploy.camera import ImageFolderSource, SourceError, open_source
+from regrasp_mjx.deploy.run import ThreadedSource
 
 
 def frames(n=5, h=48, w=64):
@@ -31,6 +33,35 @@ def test_image_folder_in_sorted_order(tmp_path):
   assert [t for _, t in got] == pytest.approx([0.0, 0.1, 0.2, 0.3])
   with pytest.raises(SourceError, match="read after close"):
     src.read()
+
+
+def _read_all(src: ThreadedSource, timeout_s: float = 30.0) -> tuple[int, float]:
+  """(frames seen, seconds) until the reader thread has exhausted its source."""
+  t0 = time.monotonic()
+  seen = 0
+  while not src.exhausted and time.monotonic() - t0 < timeout_s:
+    seen += src.poll() is not None
+    time.sleep(0.002)
+  return seen + (src.poll() is not None), time.monotonic() - t0
+
+
+class _LiveFolder(ImageFolderSource):
+  live = True  # stands for a camera: delivers at its own rate, so it is never paced
+
+
+def test_recordings_are_paced_at_fps_live_cameras_not(tmp_path):
+  # A live camera read slower than it delivers hands out its driver's queued, stale frames.
+  for i, img in enumerate(frames(6)):
+    cv2.imwrite(str(tmp_path / f"{i}.png"), img)
+  paced = ThreadedSource(open_source(tmp_path), fps=20.0)
+  seen, took = _read_all(paced)
+  paced.close()
+  assert paced.error is None and seen >= 1
+  assert took >= 5 / 20.0  # six frames, five intervals of 1/20 s at least
+  live = ThreadedSource(_LiveFolder(tmp_path), fps=1.0)  # paced, it would take 5 s
+  seen, took = _read_all(live)
+  live.close()
+  assert live.error is None and took < 3.0
 
 
 def test_video_file_round_trip(tmp_path):

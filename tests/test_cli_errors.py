@@ -124,6 +124,17 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (train + ["--cache", under], below),
     (train + ["--resume", str(d / "run")], "run/config.json: not a valid run config"),
     (train + ["--env.fault-nan-rate", "2"], "fault_nan_rate must be in [0, 1], got 2.0"),
+    (train + ["--friction", "0.5", "0.1"], "--friction 0.5 0.1: friction_range must satisfy"),
+    (train + ["--mass", "0", "9"], "--mass 0 9: mass_range_g must satisfy 0 < lo <= hi"),
+    (train + ["--env.friction-range", "0", "1"], "--env.friction-range: friction_range must"),
+    (
+      train + ["--friction", "0.1", "0.2", "--env.friction-range", "0.1", "0.3"],
+      "--friction and --env.friction-range set the same field; give one",
+    ),
+    (
+      train + ["--eval-envs", "100000000", "--out", str(d / "big")],  # 4 kB each: 370 GiB
+      ("the environments' states alone: 3", "GiB free; use fewer environments (--num-envs 64"),
+    ),
     (train + ["--algo", "dqn"], "invalid choice: 'dqn'"),
     (train + ["--xla-autotune", "always"], "invalid choice: 'always'"),
     (train + ["--frobnicate"], "unrecognized arguments: --frobnicate"),
@@ -147,7 +158,8 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (export + [folder], "the following arguments are required: --out"),
     # python -m regrasp_mjx.demos record|validate
     (demos + ["validate", folder], (folder, "is a directory")),
-    (demos + ["record", "--friction", "-1", "--out", str(d / "x.npz")], "friction_range must"),
+    (demos + ["record", "--friction", "-1", "--out", str(d / "x.npz")], "--friction -1.0: fric"),
+    (demos + ["record", "--mass-g", "0", "--out", str(d / "x.npz")], "--mass-g 0.0: mass_range"),
     (demos + ["record", "--object", "anvil", "--out", str(d / "x.npz")], "unknown object"),
     (demos + ["record", "--out", folder], (folder, "is a directory")),
     (demos + ["record", "--out", f"{under}.npz"], below),
@@ -328,9 +340,9 @@ def test_every_command_rejects_bad_input_in_one_line(files):
       cmd = " ".join(a.replace(str(files), "D") for a in argv[1:])
       failures.append(f"{cmd}\n  -> rc {r.returncode}, want {want!r}, stderr: {r.stderr[-800:]}")
   assert not failures, f"{len(failures)} of {len(cases)} failed:\n" + "\n".join(failures)
-  # A refused command leaves nothing behind: simrobot's --trial-log t.csv (refused at the bind)
-  # and teleop record's --out t.npz are never made.
-  assert not (files / "t.csv").exists() and not (files / "t.npz").exists()
+  # A refused command leaves nothing behind: simrobot's --trial-log t.csv (refused at the bind),
+  # teleop record's --out t.npz and train.py's --out big (refused for memory) are never made.
+  assert not any((files / name).exists() for name in ("t.csv", "t.npz", "big"))
 
 
 def test_importing_the_trainers_prints_nothing():

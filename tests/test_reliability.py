@@ -553,6 +553,35 @@ def test_atheris_fuzz_file_loaders(tmp_path):
   assert res.returncode == 0, res.stderr.decode()[-3000:]
 
 
+# ------------------------------------------------------------------ run folders
+def test_a_run_folder_lock_refuses_a_second_process_and_dies_with_its_holder(tmp_path):
+  # The holder is another process (flock is per open file, so one process could test it too,
+  # but not that a killed holder leaves no stale lock).
+  code = "import sys, time; from regrasp_mjx import io; f = io.lock_folder(sys.argv[1]); "
+  code += "print('held', flush=True); time.sleep(60)"
+  env = {**os.environ, "PYTHONPATH": str(ROOT)}
+  holder = subprocess.Popen(
+    [sys.executable, "-c", code, str(tmp_path)], env=env, stdout=subprocess.PIPE, text=True
+  )
+  try:
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(
+      io.FolderBusy, match=rf"run folder .*: in use by another process \(pid {holder.pid}\)"
+    ):
+      io.lock_folder(tmp_path, "run folder")
+  finally:
+    holder.kill()
+    holder.wait(10)
+  io.lock_folder(tmp_path).close()  # SIGKILL released it: no stale lock
+
+
+def test_new_folder_gives_each_caller_a_folder_of_its_own(tmp_path):
+  base = tmp_path / "runs" / "gail_cuboid_20261222-120000"  # two runs started in one second
+  got = [io.new_folder(base) for _ in range(3)]
+  assert [p.name for p in got] == [base.name, f"{base.name}-2", f"{base.name}-3"]
+  assert all(p.is_dir() and not any(p.iterdir()) for p in got)
+
+
 # ------------------------------------------------------------------ training with NaN physics
 def test_fault_rate_is_validated_and_the_c_twin_ignores_it():
   from regrasp_mjx.config import EnvConfig

@@ -7,6 +7,7 @@ runs are served by the persistent compilation cache.
 import csv
 import dataclasses
 import hashlib
+import os
 import subprocess
 import sys
 import types
@@ -160,6 +161,14 @@ def test_resume_equals_uninterrupted(tmp_path):
   other = demos.save(tmp_path / "other.npz", copy)
   with pytest.raises(ValueError, match=r"other.npz .* are not the ones .* trained on"):
     run.train(dataclasses.replace(cfg, demos=str(other)), tmp_path / "b", **quiet)
+  # A folder in use (its lock held, here by this process's own open file) is refused, and a
+  # new run into a folder that holds one (an --out given twice at once) too. The calls above
+  # each took and released the lock: it outlives no run.train.
+  with io.lock_folder(tmp_path / "b"):
+    with pytest.raises(io.FolderBusy, match=rf"run folder .*b: in use by .*pid {os.getpid()}"):
+      run.train(cfg, tmp_path / "b", **quiet)
+  with pytest.raises(ValueError, match="holds a run already; resume it or use another folder"):
+    run.train(cfg, tmp_path / "b", progress=False, log=lambda *_: None)
   assert (tmp_path / "b" / "config.json").read_bytes() == before
 
 
@@ -209,6 +218,16 @@ def test_compile_fns_calls_meanwhile_once_and_returns_its_result(monkeypatch):
   assert again == (epoch, evaluate, "again", 0.0)
   out, m = epoch(state)
   assert out.tolist() == [[2.0] * 4] and float(m["n"][0]) == 4.0
+  # Each compiled program is checked against a device's free bytes by XLA's own account (the
+  # 16-byte state, outputs less the donated state they reuse, temporaries): the epoch's 52
+  # bytes on jax 0.10's CPU and the evaluation's 20 fit 64 bytes and not 16.
+  need = run.program_bytes(epoch, run.tree_bytes(state))
+  assert need is not None and 16 <= need <= 64, need
+  monkeypatch.setattr(run, "_COMPILED", {})
+  run.compile_fns(trainer, state, free=64)
+  monkeypatch.setattr(run, "_COMPILED", {})
+  with pytest.raises(ValueError, match=r"^an (epoch|evaluation): 0.00 GiB of CPU memory needed, "):
+    run.compile_fns(trainer, state, free=16)
 
 
 def test_corrupt_checkpoint_falls_back(tmp_path, capsys):

@@ -36,6 +36,9 @@ class FrameSource(abc.ABC):
   """A stream of frames. Use as a context manager, or call ``close()``."""
 
   name: str = "source"
+  live: bool = False
+  """A camera that delivers frames at its own rate (True), or a recording that is read as fast
+  as it is asked (False: a folder, a video file)."""
 
   @abc.abstractmethod
   def read(self) -> tuple[np.ndarray | None, float]:
@@ -127,6 +130,8 @@ class VideoCaptureSource(FrameSource):
 
 class RealSenseSource(FrameSource):
   """The colour stream of an Intel RealSense camera (the paper's D4xx) via ``pyrealsense2``."""
+
+  live = True
 
   def __init__(
     self,

@@ -278,8 +278,10 @@ class ThreadedSource:
 
   Frames are stamped with the clock when the thread got them: the sources' own timestamps are
   not in the controller's clock (a folder's are index / fps), so the time the camera took to
-  deliver a frame is invisible here and adds to the real latency. ``min_interval_s`` paces
-  sources that would otherwise be read as fast as possible (folders, video files).
+  deliver a frame is invisible here and adds to the real latency. ``fps`` paces sources that
+  would otherwise be read as fast as possible (folders, video files); a live camera
+  (``source.live``) is never paced, since a camera read slower than it delivers hands out the
+  old frames its driver queued, each one later than the last.
   """
 
   def __init__(
@@ -287,11 +289,11 @@ class ThreadedSource:
     source: camera_lib.FrameSource,
     *,
     clock: Callable[[], float] = time.monotonic,
-    min_interval_s: float = 0.0,
+    fps: float | None = None,
   ):
     self.source = source
     self.clock = clock
-    self.min_interval_s = min_interval_s
+    self.min_interval_s = 1.0 / fps if fps and not source.live else 0.0
     self._lock = threading.Lock()
     self._newest: Frame | None = None
     self._seq = 0
@@ -338,7 +340,8 @@ def open_camera(
   flag: str = "camera",
 ) -> UdpFrameSource | ThreadedSource:
   """``udp:HOST:PORT`` (the simulated robot's stream) or any ``camera.open_source`` spec;
-  a bad or unresolvable address raises ValueError naming ``flag``."""
+  a bad or unresolvable address raises ValueError naming ``flag``. ``fps`` paces recordings
+  (folders, video files) only: live cameras and the UDP stream deliver at their own rate."""
   if spec.startswith("udp:"):
     server = address_arg(spec[4:], flag)
     bind = bind_address(server, None, flag)
@@ -346,8 +349,7 @@ def open_camera(
       return UdpFrameSource(server, clock=clock, bind=bind)
     except OSError as e:
       raise ValueError(f"{flag} {spec}: cannot bind {bind[0]} ({os_reason(e)})") from None
-  src = camera_lib.open_source(spec)
-  return ThreadedSource(src, clock=clock, min_interval_s=1.0 / fps if fps else 0.0)
+  return ThreadedSource(camera_lib.open_source(spec), clock=clock, fps=fps)
 
 
 def parse_address(text: str) -> link.Address:
@@ -1647,7 +1649,13 @@ def build_parser() -> argparse.ArgumentParser:
     help="controller minus robot clock, s: 0 on one host (default), 'auto' to estimate it",
   )
   p.add_argument("--realtime-factor", type=float, default=1.0, help="must match the robot's")
-  p.add_argument("--camera-fps", type=float, default=30.0, help="pace of file camera sources")
+  p.add_argument(
+    "--camera-fps",
+    type=float,
+    default=30.0,
+    help="frames a second read from a folder or video file --camera (live cameras and udp: "
+    "streams deliver at their own rate)",
+  )
   p.add_argument(
     "--reset-after-stop",
     action="store_true",

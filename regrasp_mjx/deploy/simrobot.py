@@ -64,7 +64,7 @@ import cv2
 import mujoco
 import numpy as np
 
-from regrasp_mjx import cmdline, io, mdp
+from regrasp_mjx import cmdline, config, io, mdp
 from regrasp_mjx.config import EnvConfig
 from regrasp_mjx.deploy import link, protocol, run
 from regrasp_mjx.deploy import synthetic as S
@@ -757,17 +757,14 @@ def _check_flags(args) -> None:
       f"--duration-s must be a finite number >= 0 (leave it out to serve until SIGINT), "
       f"got {args.duration_s}"
     )
-  EnvConfig(object=args.object)  # an unknown object is named here, not in a traceback
-  # Each flag the twin's EnvConfig checks, alone, so its error names the flag.
-  for flag, text, field in (
-    ("--friction", args.friction, {"friction_range": _range(args.friction, "--friction")}),
-    ("--mass-g", args.mass_g, {"mass_range_g": _range(args.mass_g, "--mass-g")}),
-    ("--grip-latency-s", args.grip_latency_s, {"grip_latency_s": args.grip_latency_s}),
-  ):
-    try:
-      EnvConfig(object=args.object, **field)
-    except ValueError as e:
-      raise ValueError(f"{flag} {text}: {e}") from None
+  config.check_env_flags(  # the twin's EnvConfig checks, each flag's alone
+    args.object,
+    (
+      ("--friction", args.friction, {"friction_range": _range(args.friction, "--friction")}),
+      ("--mass-g", args.mass_g, {"mass_range_g": _range(args.mass_g, "--mass-g")}),
+      ("--grip-latency-s", args.grip_latency_s, {"grip_latency_s": args.grip_latency_s}),
+    ),
+  )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
