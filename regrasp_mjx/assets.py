@@ -116,6 +116,17 @@ def model_xml(name: str) -> str:
 
 PALMS = ("pads", "box")
 """Palm contact surfaces: two sphere pads (the default) or the flat palm box (box-box on MJX)."""
+PALM_SUPPORT_MM = {"pads": 45.0, "box": 60.0}
+"""How far along the rail each palm surface holds an object up: the pads' centres (+-45 mm) and
+the palm box's half-length (60 mm) in ``hand.xml``. An object whose centre is further than this
+plus half its length from the palm's centre touches neither and falls (``support_mm``)."""
+
+
+def support_mm(name: str, palm: str = "pads") -> float:
+  """|O_p| beyond which object ``name`` has left the palm ``palm`` (``PALM_SUPPORT_MM``)."""
+  return PALM_SUPPORT_MM[palm] + OBJECTS[name].length_mm / 2.0
+
+
 _PADS = ("palm_pad_a", "palm_pad_b")
 
 

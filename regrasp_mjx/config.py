@@ -80,6 +80,8 @@ EVAL_SEED_OFFSET = 1_000_003
 MAX_SEED = 2**31
 """Seeds, evaluation's included, stay below this (a PRNG key's int32 range)."""
 
+MAX_SIM_DT = 0.01
+"""The longest physics step: half MuJoCo's default contact time constant (solref 0.02 s)."""
 MAX_SUBSTEPS = 1000
 """The most physics steps a control step may take (ctrl_dt / sim_dt): a sim_dt typed as 1e-30 is
 refused here, not after minutes of compiling (the paper's task takes 5)."""
@@ -116,7 +118,10 @@ class EnvConfig:
   grip_radius_mm: float = 10.0
   """The hand grips when |O_p - G_p| <= grip_radius_mm (the paper's done condition)."""
   drop_distance_mm: float = 200.0
-  """Gamma (dropped) is set when |O_p - G_p| > drop_distance_mm."""
+  """Gamma (dropped) is set when |O_p - G_p| > drop_distance_mm (the paper's), or when the
+  object has slid off the palm: |O_p| > support_mm, where it touches no palm surface and falls
+  (the paper's rule alone let an object that fell off and swung back under the palm on its
+  slide joints count as gripped at the goal, 270 mm below it)."""
   drop_penalty: float = 10000.0
   """lambda: the reward is -(1 - Gamma)|O_p - G_p| - lambda Gamma, distances in mm."""
   tilt_shaping: float = 0.0
@@ -157,7 +162,9 @@ class EnvConfig:
   grip_close_s: float = 0.15
   """Time for the finger target to travel from open to closed once the grip starts."""
   grip_latency_s: float = 0.0
-  """Delay between the grip command and the finger starting to close."""
+  """Delay between the grip command and the finger starting to close, beyond the one control
+  step the command always waits: the finger's target first moves in the control step after
+  the one that gripped (ctrl_dt, 20 ms, with 0 here)."""
   obs_noise_mm: float = 0.0
   """Std of Gaussian noise on the observed object position (a camera estimate)."""
   obs_noise_rad: float = 0.0
@@ -220,11 +227,27 @@ class EnvConfig:
         raise ValueError(
           f"static_friction_ratio_range must satisfy 1 <= lo <= hi <= 3, got {lo}, {hi}"
         )
-    for name in ("settle_steps", "obs_delay_steps", "solver_iterations", "ls_iterations"):
+    ints = ("episode_steps", "settle_steps", "obs_delay_steps")
+    for name in ints + ("solver_iterations", "ls_iterations", "c_ls_iterations"):
+      v = getattr(self, name)
+      if not isinstance(v, numbers.Integral) or isinstance(v, bool):
+        raise ValueError(f"{name} must be an integer, got {v!r}")
+    for name in ("settle_steps", "obs_delay_steps"):
       if getattr(self, name) < 0:
         raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-    if self.c_ls_iterations < 1:
-      raise ValueError(f"c_ls_iterations must be >= 1, got {self.c_ls_iterations}")
+    for name in ("solver_iterations", "ls_iterations", "c_ls_iterations"):
+      if getattr(self, name) < 1:  # 0: the solver ignores the contacts (349 m in 0.5 s, C twin)
+        raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+    if self.sim_dt > MAX_SIM_DT:
+      raise ValueError(
+        f"sim_dt must be <= {MAX_SIM_DT} s, got {self.sim_dt}: MuJoCo's contacts (time constant "
+        "0.02 s) are unstable at longer steps (0.02 s threw the object 17 cm off the palm)"
+      )
+    if self.success_after_grip and self.settle_steps >= self.episode_steps:
+      raise ValueError(
+        f"settle_steps {self.settle_steps} must be below episode_steps {self.episode_steps} with "
+        "success_after_grip: no episode would last long enough to settle"
+      )
     if self.obs_delay_steps > self.episode_steps:  # each environment holds a line this long
       raise ValueError(
         f"obs_delay_steps {self.obs_delay_steps} is longer than an episode ({self.episode_steps})"
@@ -233,6 +256,11 @@ class EnvConfig:
       raise ValueError(
         f"goal_max_mm {self.goal_max_mm} must be below drop_distance_mm {self.drop_distance_mm}: "
         "such a goal counts as dropped from the start"
+      )
+    if self.goal_max_mm + self.grip_radius_mm >= self.support_mm:
+      raise ValueError(
+        f"goal_max_mm {self.goal_max_mm} plus grip_radius_mm {self.grip_radius_mm} must be below "
+        f"{self.support_mm:g} mm, where the {self.object} leaves the {self.palm} palm (support_mm)"
       )
     _check_finite(
       self,
@@ -249,6 +277,12 @@ class EnvConfig:
       raise ValueError(f"shaping_discount must be in (0, 1], got {self.shaping_discount}")
     if not 0 <= self.fault_nan_rate <= 1:
       raise ValueError(f"fault_nan_rate must be in [0, 1], got {self.fault_nan_rate}")
+
+  @property
+  def support_mm(self) -> float:
+    """|O_p| beyond which the object has left the palm and falls (``assets.support_mm``): 135 mm
+    for the training cuboid on the pads."""
+    return assets.support_mm(self.object, self.palm)
 
   @property
   def n_substeps(self) -> int:

@@ -22,6 +22,7 @@ Needs numpy and mujoco only (the recorder drives the MuJoCo C twin with the scri
 from __future__ import annotations
 
 import dataclasses
+import json
 import pathlib
 import sys
 
@@ -201,11 +202,17 @@ DYNAMICS_FIELDS = (
   "wrist_step_rad",
   "wrist_limit_rad",
   "grip_close_s",
+  "grip_latency_s",
   "settle_steps",
   "solver_iterations",
   "ls_iterations",
   "solver_tolerance",
+  "static_friction_ratio_range",
+  "obs_delay_steps",  # the expert acted on the state, GAIL's policy on observations this old
 )
+RECORDED_SINCE = {"static_friction_ratio_range": None}
+"""DYNAMICS_FIELDS added after files were shipped, with the value every earlier file had: a file
+that does not record one was made before it existed."""
 
 
 def env_differences(demos: Demos, cfg: EnvConfig) -> list[str]:
@@ -213,8 +220,9 @@ def env_differences(demos: Demos, cfg: EnvConfig) -> list[str]:
   (a field the file does not record counts as different), each as ``"name REC (training CUR)"``."""
   recorded = demos.metadata.get("env")
   recorded = recorded if isinstance(recorded, dict) else {}
-  current = cfg.to_dict()
+  current = json.loads(json.dumps(cfg.to_dict()))  # as a file records it: tuples as lists
   out = []
+  recorded = {**RECORDED_SINCE, **recorded}
   for k in DYNAMICS_FIELDS:
     if k not in recorded:
       out.append(f"{k} not recorded (training {current[k]!r})")

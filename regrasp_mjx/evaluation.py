@@ -961,6 +961,14 @@ class Evaluator:
         f"goals must lie within +-{base.drop_distance_mm} mm (the drop distance), "
         f"got {list(grid.goals_mm)}"
       )
+    if grid.goals_mm is not None:
+      for obj in grid.objects:
+        reach = assets.support_mm(obj, base.palm) - base.grip_radius_mm  # the grip window on it
+        if max(abs(g) for g in grid.goals_mm) >= reach:
+          raise ValueError(
+            f"goals must lie within +-{reach:g} mm for the {obj} (where its grip window leaves "
+            f"the {base.palm} palm), got {list(grid.goals_mm)}"
+          )
     check_host_memory(grid, len(policies), base.episode_steps + base.settle_steps)
     groups = _groups(policies)
     units = []  # (setting, object, cfg, trial arrays, video trials, [(group, [chunk args])])

@@ -151,7 +151,7 @@ def outcome(
   ``wrist_target`` arguments are the state before and after the step; unused otherwise).
   """
   distance = xp.abs(obj_mm - goal_mm)
-  dropped = distance > cfg.drop_distance_mm
+  dropped = (distance > cfg.drop_distance_mm) | (xp.abs(obj_mm) > cfg.support_mm)
   reached = distance <= cfg.grip_radius_mm
   grip_now = reached & ~gripped & ~dropped
   grip_steps = xp.where(gripped, grip_steps + 1, 0)
@@ -224,8 +224,13 @@ def randomize(base: PhysicsParams, ids: ModelIds, friction, mass_g, xp: Any = np
   Friction is set on the object's geoms: MuJoCo takes the larger coefficient of a contact's two
   geoms, and the palm's is 0, so the object's value is the object-palm Coulomb coefficient (the
   fingertips' 1.0 still grips). Mass scales the inertia with it, so the centre of mass and the
-  radii of gyration stay and the physics stays consistent; the inverse weights that scale
-  contact softness and the ancestors' subtree masses follow.
+  radii of gyration stay and the physics stays consistent; the object's inverse weights (the
+  translational part of ``body_invweight0``, which sets the contacts' softness, and its slide
+  dofs' ``dof_invweight0``) scale as ``mj_setConst`` would set them, and the subtree masses of
+  its ancestors below the world follow. Not recomputed: the wrist dof's ``dof_invweight0`` (the
+  softness of the wrist's joint limit only; 94.6 where ``mj_setConst`` gives 63.7 at 2 kg), the
+  world's subtree mass, and the rotational part of ``body_invweight0``, which condim-3 contacts
+  do not read.
   """
   obj, geoms = ids.object_body, np.array(ids.object_geoms)
   m0 = base.body_mass[obj]

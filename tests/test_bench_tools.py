@@ -168,7 +168,7 @@ def test_state_cost_solver_specs():
   for bad, msg in [
     ("10", "expected ITERATIONS:LS_ITERATIONS"),
     ("a:1", "expected ITERATIONS:LS_ITERATIONS"),
-    ("10:-2", "ls_iterations must be >= 0"),
+    ("10:-2", "ls_iterations must be >= 1"),
     ("10:10:nan", "solver_tolerance must be a finite number"),
   ]:
     with pytest.raises(argparse.ArgumentTypeError, match=f"^{re.escape(bad)}: {msg}"):

@@ -712,6 +712,7 @@ def test_an_object_that_slid_off_after_the_grip_still_lengthens_the_lead(gentle_
   assert s.outcome == "stopped" and s.stop_reason == "marker" and s.gripped, s.line()
   assert s.final_offset_mm > 0 and s.grip_speed_mm_s > run.MIN_GRIP_SPEED_MM_S, s
   assert robot.trials[0].final_error_mm > s.final_offset_mm + 50.0  # far past its last sighting
+  assert robot.trials[0].left_palm and not robot.trials[0].success  # it fell off the palm
   assert ctrl.grip_lead_s == run.adapt_lead(0.125, s.final_offset_mm, s.grip_speed_mm_s, 1.0)
   assert ctrl.grip_lead_s > 0.125
   assert_only_valid_messages(tap.sent)

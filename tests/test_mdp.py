@@ -24,8 +24,23 @@ def test_reward_distance_and_drop():
   # 210 mm away: dropped, reward = -(1 - 1) * 210 - 10000 * 1 = -10000, terminal.
   o = _out(-170.0, 40.0)
   assert o.dropped and o.reward == pytest.approx(-10000.0) and o.terminal and not o.success
-  # Exactly 200 mm is not dropped (Gamma needs > 200 mm).
-  assert not _out(-160.0, 40.0).dropped
+  # Exactly 200 mm is not dropped (Gamma needs > 200 mm): on the 320 mm cuboid_real, which
+  # stays on the pads to |O_p| = 205 mm (the 180 mm cuboid leaves them at 135 mm).
+  real = dataclasses.replace(CFG, object="cuboid_real")
+  assert not _out(-160.0, 40.0, cfg=real).dropped and _out(-160.1, 40.0, cfg=real).dropped
+
+
+def test_an_object_off_the_palm_is_dropped():
+  # The cuboid (180 mm) leaves the pads (+-45 mm) at |O_p| > 135 mm, well within the paper's
+  # 200 mm of a goal; past it, it is dropped (and a palm box, 60 mm, holds it 15 mm longer).
+  assert CFG.support_mm == 135.0
+  assert dataclasses.replace(CFG, palm="box").support_mm == 150.0
+  o = _out(-136.0, -30.0)  # 106 mm from the goal
+  assert o.dropped and o.terminal and o.reward == pytest.approx(-10000.0) and not o.success
+  assert not _out(-134.0, -30.0).dropped and not _out(134.0, 30.0).dropped
+  assert _out(136.0, 30.0).dropped
+  got = mdp.outcome(jnp.float32(-136.0), -30.0, jnp.bool_(False), 0, 1, CFG, jnp)
+  assert bool(got.dropped)
 
 
 def test_grip_window_ends_paper_episode_with_success():
@@ -141,6 +156,18 @@ def test_finger_ramp():
     ({"c_ls_iterations": -5}, "c_ls_iterations must be >= 1, got -5"),
     ({"obs_delay_steps": 100_000}, r"obs_delay_steps 100000 is longer than an episode \(150\)"),
     ({"goal_max_mm": 1e9}, "goal_max_mm 1000000000.0 must be below drop_distance_mm 200.0"),
+    # The cuboid leaves the pads at 135 mm: a goal whose grip window reaches past it is refused.
+    ({"goal_max_mm": 126.0}, r"plus grip_radius_mm 10.0 must be below 135 mm, where the cuboid"),
+    # 20 ms steps made MuJoCo's contacts unstable (the object thrown 17 cm off the palm).
+    ({"sim_dt": 0.02}, r"sim_dt must be <= 0.01 s, got 0.02"),
+    ({"solver_iterations": 0}, "solver_iterations must be >= 1, got 0"),
+    ({"ls_iterations": 0}, "ls_iterations must be >= 1, got 0"),
+    ({"episode_steps": 150.5}, "episode_steps must be an integer, got 150.5"),
+    ({"obs_delay_steps": 1.5}, "obs_delay_steps must be an integer, got 1.5"),
+    (
+      {"success_after_grip": True, "settle_steps": 150},
+      "settle_steps 150 must be below episode_steps 150 with success_after_grip",
+    ),
   ],
 )
 def test_config_rejects_bad_values(kwargs, msg):

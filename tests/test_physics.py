@@ -184,3 +184,30 @@ def test_static_friction_ratio_is_drawn_per_episode_and_checked():
   for bad in ((0.9, 1.2), (1.5, 1.2), (1.0, 3.5)):
     with pytest.raises(ValueError, match="static_friction_ratio_range must satisfy"):
       EnvConfig(static_friction_ratio_range=bad)
+
+
+@pytest.mark.parametrize("palm", ["pads", "box"])
+def test_an_object_that_slides_off_the_palm_is_dropped_there(palm):
+  # Past support_mm the object touches no palm surface and falls: the step that takes it there
+  # is dropped, though it is still within the paper's 200 mm of the goal. Before, the episode
+  # went on; an object tilted off the -y end and swung back on its slide joints as the wrist
+  # tilted the other way ended "gripped at the goal" 271 mm below the palm.
+  cfg = EnvConfig(palm=palm, episode_steps=400)
+  sim = RegraspSim(cfg, seed=0)
+  sim.reset(goal_mm=30.0, friction=0.3, mass_g=156.0)
+  z = []
+  for _ in range(400):
+    sim.set_wrist_target(0.31)  # above the friction angle: it slides towards -y
+    r = sim.step(None)
+    z.append(abs(1000 * sim.d.qpos[sim.ids.object_z_qpos]))
+    if r.done:
+      break
+  assert r.done and r.dropped and not r.success, r
+  assert -sim.object_mm > cfg.support_mm and r.distance_mm < cfg.drop_distance_mm, r
+  assert max(z[:-1]) < 5.0  # on the palm until the step it left it
+  # Short of support_mm it rests on the palm: placed 10 mm inside and held level.
+  sim.reset(goal_mm=30.0, friction=0.3, mass_g=156.0)
+  sim.d.qpos[sim.ids.object_y_qpos] = (-cfg.support_mm + 10) / 1000.0
+  for _ in range(10):
+    r = sim.step(0)  # 0: hold
+  assert not r.dropped and abs(1000 * sim.d.qpos[sim.ids.object_z_qpos]) < 1.0

@@ -38,7 +38,8 @@ What it does, on the clock ``run.ScaledClock(--realtime-factor)``:
 - **Impairments**: ``--loss`` etc. impair everything the robot sends on the link (FEEDBACK,
   ACK) through ``link.LossySocket``; ``--frame-loss`` drops camera datagrams.
 - **Truth**: each trial's true outcome (object position at the grip command and at the end,
-  overshoot, success = gripped and within the grip radius at the end) goes to ``--trial-log``.
+  overshoot, success = gripped, never off the palm and within the grip radius at the end) goes
+  to ``--trial-log``.
 
 Test hooks (attributes a test may flip while ``serve`` runs on a thread): ``feedback_enabled``
 (False: the robot goes silent), ``marker_visible`` (False: frames without the marker).
@@ -305,6 +306,9 @@ class TrialTruth:
   final_mm: float = math.nan
   final_error_mm: float = math.nan
   overshoot_mm: float = 0.0
+  left_palm: bool = False
+  """The object slid off the palm at some tick (|O_p| > ``EnvConfig.support_mm``): it fell, and
+  the trial failed even where it swung back to the goal below the palm."""
   success: bool = False
   duration_s: float = 0.0
 
@@ -540,7 +544,8 @@ class SimRobot:
     self._advance_to(now)
     tr.final_mm = self.sim.object_mm if self._finite() else math.nan
     tr.final_error_mm = abs(tr.final_mm - tr.goal_mm)
-    tr.success = tr.gripped and tr.final_error_mm <= self.env_cfg.grip_radius_mm
+    ok = tr.gripped and not tr.left_palm
+    tr.success = ok and tr.final_error_mm <= self.env_cfg.grip_radius_mm
     tr.duration_s = now - self._trial_t0
     self.trials.append(tr)
     self._trial = None
@@ -584,6 +589,7 @@ class SimRobot:
       obj = sim.object_mm
       direction = 1.0 if tr.goal_mm >= self._start_mm else -1.0
       tr.overshoot_mm = max(tr.overshoot_mm, direction * (obj - tr.goal_mm))
+      tr.left_palm |= abs(obj) > ecfg.support_mm
       if self._grip and not tr.gripped:
         tr.gripped, tr.t_grip_s, tr.object_at_grip_mm = True, t - self._trial_t0, obj
     if not self.feedback_enabled or self.link.peer is None:
