@@ -189,7 +189,10 @@ def main(argv=None) -> int:
   from regrasp_mjx import run
 
   try:
-    res = run.train(cfg, out, resume=args.resume is not None, progress=not args.no_progress)
+    try:
+      res = run.train(cfg, out, resume=args.resume is not None, progress=not args.no_progress)
+    except jax.errors.JaxRuntimeError as e:  # out of memory while it ran: one line too
+      raise run.out_of_memory(e, "training", cfg) or e from None
   except (ValueError, OSError, run.TrainingError) as e:  # OSError: a full disk, say
     if args.resume is None and args.out is None:  # the default folder made above, if still empty
       with contextlib.suppress(OSError):

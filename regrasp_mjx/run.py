@@ -13,6 +13,7 @@ import dataclasses
 import json
 import math
 import pathlib
+import re
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -140,6 +141,20 @@ def check_fits(need: int | None, free: int | None, what: str, cfg: TrainConfig) 
   )
 
 
+def out_of_memory(e: Exception, what: str, cfg: TrainConfig) -> ValueError | None:
+  """XLA's RESOURCE_EXHAUSTED as a one-line ValueError naming the flags that size the run
+  (None for any other error)."""
+  text = str(e)
+  if "RESOURCE_EXHAUSTED" not in text:
+    return None
+  found = re.search(r"Out of memory while trying to allocate [\d.]+ ?\w+", text)
+  why = found.group(0) if found else text.splitlines()[0]
+  return ValueError(
+    f"{what}: out of {jax.devices()[0].platform.upper()} memory ({why}); use fewer environments "
+    f"(--num-envs {cfg.num_envs}, --eval-envs {cfg.eval_envs}, --seeds {cfg.seeds})"
+  )
+
+
 def compile_fns(trainer: training.Trainer, state, meanwhile=None, free=None):
   """AOT-compiles epoch (donating its state) and evaluate for ``state``'s shapes (arrays or
   shape structs), placed as ``training.shard_batch`` places a state.
@@ -182,7 +197,10 @@ def compile_fns(trainer: training.Trainer, state, meanwhile=None, free=None):
   resident = tree_bytes(state) // jax.local_device_count()
 
   def compile_timed(lowered, what):
-    out = lowered.compile()
+    try:
+      out = lowered.compile()
+    except jax.errors.JaxRuntimeError as e:  # XLA's autotuner runs kernels on the batch's buffers
+      raise out_of_memory(e, f"compiling {what}", cfg) or e from None
     done.append(time.perf_counter())
     check_fits(program_bytes(out, resident), free, what, cfg)
     return out
@@ -372,15 +390,34 @@ def train(
   The run folder is locked (``io.lock_folder``) from before its checkpoints are read to the
   return: a second process in the same folder (two ``--resume``, one ``--out`` given twice)
   is refused, where it would have interleaved checkpoints and logs with the first's."""
-  held = []
+  run_dir = pathlib.Path(out_dir)
+  existed = run_dir.exists()
+  held, made = [], []  # the lock's file; what this process wrote before its first checkpoint
   try:
-    return _train(cfg, pathlib.Path(out_dir), resume, progress, log, held)
+    return _train(cfg, run_dir, resume, progress, log, held, made)
+  except BaseException:
+    if held and made:  # a new run refused or failed before it saved anything: nothing left
+      _remove_unstarted(run_dir, made, remove_folder=not existed)
+    raise
   finally:
     for f in held:
       f.close()
 
 
-def _train(cfg, run_dir, resume, progress, log, held) -> RunResult:
+def _remove_unstarted(run_dir: pathlib.Path, made: list[pathlib.Path], remove_folder: bool):
+  """Removes what a new run wrote before it saved anything (its config.json), with its lock
+  and the folder it made, where nothing else is there: a run refused after its folder was made
+  (its program out of memory, say) leaves nothing behind, and the next one can take the name."""
+  others = {p.name for p in run_dir.iterdir()} - {p.name for p in made} - {io.LOCK_NAME}
+  if others:
+    return
+  for p in [*made, run_dir / io.LOCK_NAME]:
+    p.unlink(missing_ok=True)
+  if remove_folder:
+    run_dir.rmdir()
+
+
+def _train(cfg, run_dir, resume, progress, log, held, made) -> RunResult:
   wall0 = time.perf_counter()
   preload = cmdline.preload("tensorboardX", "matplotlib.pyplot", "tqdm")
   cmdline.wait_backend()  # the backend's start (or what train.py's imports left of it), timed apart
@@ -420,6 +457,8 @@ def _train(cfg, run_dir, resume, progress, log, held) -> RunResult:
     ts, record, path = found
     _check_resume(record, cfg, trainer, path)  # before config.json changes
   io.atomic_write_json(run_dir / "config.json", cfg.to_dict())
+  if found is None and not resume:
+    made.append(run_dir / "config.json")  # removed again if the run fails before it saves
   end_epoch = cfg.epochs  # this process trains start_epoch..end_epoch - 1
   if found is not None:
     start_epoch, train_s = int(record["epoch"]), float(record.get("train_s", 0.0))

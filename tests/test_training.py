@@ -172,6 +172,45 @@ def test_resume_equals_uninterrupted(tmp_path):
   assert (tmp_path / "b" / "config.json").read_bytes() == before
 
 
+def test_a_new_run_stopped_before_it_saves_leaves_nothing(tmp_path):
+  # Stopped (Ctrl-C here, XLA out of memory in use) after its folder and config.json were made
+  # and its programs compiled, before its first checkpoint: the folder it made goes, a folder
+  # it was given empty is left empty, and the next run can take either name.
+  def stop(msg):
+    if msg.startswith("compiled in"):
+      raise KeyboardInterrupt
+
+  cfg = tiny("gail", seeds=2, epochs=1)  # test_resume_equals_uninterrupted's programs
+  with pytest.raises(KeyboardInterrupt):
+    run.train(cfg, tmp_path / "made", progress=False, log=stop)
+  assert not (tmp_path / "made").exists()
+  (tmp_path / "given").mkdir()
+  with pytest.raises(KeyboardInterrupt):
+    run.train(cfg, tmp_path / "given", progress=False, log=stop)
+  assert (tmp_path / "given").is_dir() and not any((tmp_path / "given").iterdir())
+
+
+def test_out_of_memory_is_one_line_naming_the_flags():
+  # The GPU's XLA (jax 0.11.2, H100) ran out of memory while autotuning 4,194,304 environments'
+  # epoch; this is its error's text. Other runtime errors pass through.
+  e = jax.errors.JaxRuntimeError(
+    "RESOURCE_EXHAUSTED: Failed to get configs for: 13 out of 472 instructions. See logs for all "
+    "failures. Example failure: \nOut of memory while trying to allocate 64.02GiB with allocator "
+    "GPU_0_bfc on device 0. [tf-allocator-allocation-error='']"
+  )
+  got = run.out_of_memory(e, "compiling an epoch", tiny("gail", num_envs=16, eval_envs=8))
+  assert str(got) == (
+    "compiling an epoch: out of CPU memory (Out of memory while trying to allocate 64.02GiB); "
+    "use fewer environments (--num-envs 16, --eval-envs 8, --seeds 1)"
+  )
+  assert run.out_of_memory(jax.errors.JaxRuntimeError("INTERNAL: boom"), "x", tiny("gail")) is None
+  # This CPU's own: 2 TiB of ones (refused at the allocation, more than any machine here has).
+  with pytest.raises(jax.errors.JaxRuntimeError) as info:
+    jax.jit(lambda: jnp.ones((2**41,), jnp.uint8))().block_until_ready()
+  got = str(run.out_of_memory(info.value, "training", tiny("gail", num_envs=16, eval_envs=8)))
+  assert got.startswith("training: out of CPU memory (RESOURCE_EXHAUSTED: Out of memory alloc")
+
+
 def test_max_episodes_stop_evaluates_the_policy_it_exports(tmp_path):
   # Evaluations every 5th epoch, but the episode limit stops the run after the first: the
   # reported and exported success is that policy's, not the untrained one's (epoch 0).
