@@ -115,7 +115,9 @@ class RegraspSim:
     return mdp.observation(w, o, self.goal_mm, ov, wv, self.cfg, np)
 
   def set_wrist_target(self, target_rad: float) -> None:
-    """Teleoperation and the UDP robot: set the wrist target directly (clipped)."""
+    """Sets the wrist target directly (clipped), for callers that drive the wrist themselves
+    (the physics tests, a teleoperator). Unlike an action it still moves the wrist after the
+    grip, where the MJX environment and ``step`` hold it."""
     lim = self.cfg.wrist_limit_rad
     self.wrist_target = float(np.clip(target_rad, -lim, lim))
 
