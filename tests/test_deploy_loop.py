@@ -844,6 +844,26 @@ def test_refused_frames_are_named_in_the_trial_line(tilt):
   assert want in s.line(), s.line()
 
 
+def test_frames_without_a_position_are_named_in_the_trial_line(tilt):
+  # A calibration of the right size but twice the focal length (a wrong camera.json): the marker
+  # is found in every frame, its pose is off the rail, and the line says so, where it said only
+  # "marker 0/N frames" before.
+  cfg = run.ControllerConfig(hold_s=0.1, stop_s=0.3, **FAST)
+  with serving() as robot:
+    w, h = robot.camera.image_size
+    wrong = CameraCalibration(robot.camera.K * [[2.0], [2.0], [1]], robot.camera.dist, (w, h))
+    with controller(robot, tilt, cfg, calibration=wrong) as (ctrl, _, _):
+      s = ctrl.run_trial(40.0, seed=1, trial=0)
+  assert s.outcome == "stopped" and s.stop_reason == "marker" and s.detected == 0, s.line()
+  assert s.bad_frames == 0 and s.frames > 0
+  assert f", missed: pose off the rail {s.frames} (last: pose off the rail (x " in s.line(), (
+    s.line()
+  )
+  assert run.missed_reasons({"no marker": 2, "marker too small": 5}, {}) == (
+    "marker too small 5, no marker 2"
+  )
+
+
 def test_no_feedback_ever_sends_only_stop(tilt):
   """A robot that ACKs but never reports its wrist: no angle is ever known, so nothing but STOP
   may go out; the approach times out before the stop time (the return has no start angle)."""

@@ -28,10 +28,19 @@ def test_pd_rate_and_position_limits():
   # e = 0.8: P = 0.08, clipped to the 0.01 rad step -> u = 0.01, v = 1.0 rad/s
   assert c.step(0.8, 0.0) == pytest.approx((0.01, 1.0))
   # a target beyond the limit is clipped to 0.88 first: e = 0.88 - 0.875 = 0.005, P = 0.0005
+  c.reset()  # a new start: the command's own rate counts from the previous command
   assert c.step(5.0, 0.875).command_rad == pytest.approx(0.8755)
   # measured overshoot beyond the limit: the command is pulled back inside
   out = c.step(0.88, 0.9)
   assert out.command_rad == LIM and out.velocity_rad_s == pytest.approx((LIM - 0.9) / 0.01)
+
+
+def test_a_jumping_angle_does_not_carry_the_command():
+  # One glitched feedback sample (0.6 rad, the wrist at 0.1) sent 0.56 rad before: 23 rad/s.
+  c = pd.PDController(kp=0.1, dt=0.02, max_rate_rad_s=2.0)  # max step 0.04 rad
+  got = [c.step(0.1, y).command_rad for y in (0.1, 0.1, 0.6, 0.1, 0.1)]
+  assert got == pytest.approx([0.1, 0.1, 0.14, 0.1, 0.1])
+  assert max(abs(b - a) for a, b in zip(got, got[1:], strict=False)) <= 0.04 + 1e-12
 
 
 def test_pd_paper_gain_converges_without_overshoot():
@@ -185,7 +194,8 @@ def test_bad_inputs_are_refused_or_clamped():
   assert _tick(f, 0.025, angle=1e308).mode is pd.Mode.HOLD  # finite but no wrist angle
   assert _tick(f, 0.03, grip=math.nan).mode is pd.Mode.HOLD
   out = _tick(f, 0.04, target=-3.0, angle=0.0, grip=2.0)  # finite: clamped, and RUN
-  assert out.mode is pd.Mode.RUN and out.grip == 1.0 and out.wrist_target_rad == -0.02
+  # -0.02 from the angle, but the command moves at most 0.02 from the last one (0.02)
+  assert out.mode is pd.Mode.RUN and out.grip == 1.0 and out.wrist_target_rad == 0.0
   c = f.counts
   assert (c["bad_target"], c["bad_feedback"], c["bad_grip"]) == (1, 2, 1)
   assert (c["clamped_target"], c["clamped_grip"]) == (1, 1)

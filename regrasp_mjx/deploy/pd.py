@@ -38,7 +38,17 @@ class PDController:
     step = kp * e + I - kd * (y - y_prev) / dt    # derivative on measurement; 0 on the first step
     step = clip(step, -max_rate_rad_s * dt, +max_rate_rad_s * dt)
     u    = clip(y + step, -limit_rad, +limit_rad)
+    u    = clip(u, u_prev - max_rate_rad_s * dt, u_prev + max_rate_rad_s * dt)  # after the first
     v    = (u - y) / dt
+
+  The last line limits the command's own rate: a measured angle that jumps (one glitched
+  feedback sample, 0.6 rad where the wrist is at 0.1) cannot carry the command with it (it had
+  sent 0.56 rad, a 23 rad/s jump); the command moves at most ``max_rate_rad_s`` whatever the
+  feedback does. With a servo that sags ``delta`` under its load, the law holds the wrist only
+  while ``delta <= max_rate_rad_s * dt`` (0.04 rad at the controller's defaults; the simulated
+  robot's is 0.015-0.02 rad): a larger sag needs a larger rate limit. The derivative takes the
+  angle's change over one ``dt``: feedback that arrives slower than the ticks repeats an angle
+  (a 0, then a doubled difference), so use ``kd`` only with feedback at least at the tick rate.
 
   The derivative acts on the measurement, not the error (``d e/dt = d r/dt - d y/dt`` with the
   target term dropped), because the policy's target moves in steps and an error derivative would
@@ -80,11 +90,13 @@ class PDController:
     self.kp, self.kd, self.ki, self.i_limit_rad, self.dt = kp, kd, ki, i_limit_rad, dt
     self.max_rate_rad_s, self.limit_rad = max_rate_rad_s, limit_rad
     self._prev_angle: float | None = None
+    self._prev_command: float | None = None
     self.integral_rad = 0.0
     """The integral term ``I`` (rad), within ±i_limit_rad."""
 
   def reset(self) -> None:
     self._prev_angle = None
+    self._prev_command = None
     self.integral_rad = 0.0
 
   def pause(self) -> None:
@@ -110,12 +122,15 @@ class PDController:
     saturated = abs(step) > max_step
     step = min(max(step, -max_step), max_step)
     command = min(max(angle_rad + step, -self.limit_rad), self.limit_rad)
+    if self._prev_command is not None:  # the command's own rate
+      prev = self._prev_command
+      command = min(max(command, prev - max_step), prev + max_step)
     saturated |= command != angle_rad + step
     # Conditional integration: keep the new integral unless the output is saturated and the
     # error pushes further into the saturation (then it would only wind up).
     if not (saturated and error * step > 0):
       self.integral_rad = integral
-    self._prev_angle = angle_rad
+    self._prev_angle, self._prev_command = angle_rad, command
     return PDOutput(command, (command - angle_rad) / self.dt)
 
 

@@ -583,7 +583,8 @@ class ControllerConfig:
   i_limit_rad: float = 0.1
   """Anti-windup: the integral term's contribution to a step is clamped to ±this."""
   max_rate_rad_s: float = 2.0
-  """The PD command moves at most this fast."""
+  """The PD command moves at most this fast, from tick to tick and from the measured angle
+  (``pd.PDController``); it also bounds the servo sag the PD law can hold (rate x tick)."""
   hold_s: float = 0.1
   """Feedback or marker older than this: hold the last safe command (and do not step the policy)."""
   stop_s: float = 0.5
@@ -790,6 +791,11 @@ class TrialSummary:
   """Frames the marker estimator refused (a size other than the calibration's, say)."""
   frame_error: str = ""
   """Why, for the last of them ("" when none)."""
+  missed: str = ""
+  """Why frames the estimator read gave no position, most frequent first with their counts
+  and the last such reason in full (``"pose off the rail 12 (last: pose off the rail (x 0.2
+  mm, z -573.1 mm)), no marker 3"``; "" when none): a wrong calibration or marker setup shows
+  here, not only as a lost marker."""
 
   def line(self) -> str:
     tg = f"grip at {self.time_to_grip_s:.2f} s" if self.gripped else "no grip"
@@ -808,7 +814,19 @@ class TrialSummary:
         else ""
       )
       + (f", {self.bad_frames} frames refused: {self.frame_error}" if self.bad_frames else "")
+      + (f", missed: {self.missed}" if self.missed else "")
     )
+
+
+def missed_reasons(counts: dict[str, int], last: dict[str, str], most: int = 3) -> str:
+  """``TrialSummary.missed`` from per-reason counts (the reason up to its measured values)
+  and each reason's last full text."""
+  top = sorted(counts.items(), key=lambda kv: -kv[1])[:most]
+  parts = [
+    f"{k} {n}" + (f" (last: {last[k]})" if last.get(k, k) != k else "") if i == 0 else f"{k} {n}"
+    for i, (k, n) in enumerate(top)
+  ]
+  return ", ".join(parts)
 
 
 LOG_COLUMNS = (
@@ -1067,6 +1085,8 @@ class Controller:
     self._acks: list[tuple[protocol.Message, protocol.Ack]] = []
     self.frame_error = ""
     """Why the marker estimator refused the last frame it refused."""
+    self._missed: dict[str, int] = {}  # this trial's frames without a position, by reason
+    self._missed_last: dict[str, str] = {}
     # frames, detected, frame_s, estimate_s, latency, frame_cpu_s
     self._frame_stats = [0, 0, 0.0, 0.0, math.nan, 0.0]
     self._fd = camera.fileno() if hasattr(camera, "fileno") else None
@@ -1147,7 +1167,13 @@ class Controller:
     st[3] += t2 - t1
     st[4] = self.clock() - frame.t_capture
     pos = est.position_mm
-    if est.detected and pos is not None and math.isfinite(pos) and abs(pos) < 1000.0:
+    found = est.detected and pos is not None and math.isfinite(pos) and abs(pos) < 1000.0
+    if not found:
+      why = est.reason or ("position out of range" if est.detected else "no marker")
+      key = why.split(" (", 1)[0]
+      self._missed[key] = self._missed.get(key, 0) + 1
+      self._missed_last[key] = why
+    if found:
       st[1] += 1
       self.counts["detected"] += 1
       # The recent detections: the last fit_frames, none more than 4 hold times older than the
@@ -1226,6 +1252,7 @@ class Controller:
     self.safety.reset(t_start)
     self._frame_stats = [0, 0, 0.0, 0.0, math.nan, 0.0]
     bad_frames0 = self.counts["bad_frames"]
+    self._missed, self._missed_last = {}, {}
 
     phase, target, grip = Phase.APPROACH, math.nan, 0.0
     start_rad: float | None = None
@@ -1442,6 +1469,7 @@ class Controller:
       slide_ratio=ratio,
       bad_frames=self.counts["bad_frames"] - bad_frames0,
       frame_error=self.frame_error if self.counts["bad_frames"] > bad_frames0 else "",
+      missed=missed_reasons(self._missed, self._missed_last),
     )
 
 
