@@ -15,6 +15,7 @@ from regrasp_mjx.deploy.calibrate import (
   CalibrationError,
   CalibrationFileError,
   CameraCalibration,
+  board_points,
   calibrate_images,
   main,
 )
@@ -80,6 +81,23 @@ def test_too_few_views(board_images, tmp_path, capsys):
   assert not (tmp_path / "c.json").exists()
 
 
+def test_views_of_parallel_boards_are_refused(tmp_path, capsys):
+  # Six views facing the camera (in-plane turns only): Zhang's method cannot separate the focal
+  # length from the distance, and it wrote fx 12,434 px for 615 at an RMS of 0.025 px, exit 0.
+  centre = board_points(BOARD, SQUARE_MM).mean(axis=0)
+  for i in range(6):
+    R = S.rot_z(3 * i)
+    T = S.make_T(R, np.array([10 * (i % 3 - 1), 10 * (i % 2), 480 + 10 * i]) - R @ centre)
+    cv2.imwrite(str(tmp_path / f"v{i}.png"), S.render(TRUE, [S.chessboard_plate(T, BOARD, 25)]))
+  with pytest.raises(
+    CalibrationError, match=r"differ by at most 1\.\d degrees between views, need 20"
+  ):
+    calibrate_images([tmp_path], BOARD, SQUARE_MM)
+  assert main([str(tmp_path), "--out", str(tmp_path / "c.json")]) == 2
+  assert "tilt it 20-45 degrees between views" in capsys.readouterr().err
+  assert not (tmp_path / "c.json").exists()
+
+
 def test_bad_image_sets(board_images, tmp_path):
   files = sorted(board_images.iterdir())
   small = tmp_path / "small.png"
@@ -111,6 +129,7 @@ def test_bad_image_sets(board_images, tmp_path):
     (["x.png", "--board", "9by6"], "error: --board must look like 9x6"),
     (["x.png", "--square-mm", "abc"], "error: argument --square-mm: invalid float value"),
     ([], "error: the following arguments are required: images"),
+    (["x.png", "--min-views", "0"], "error: min_views must be >= 3 (Zhang's method needs three"),
   ],
 )
 def test_cli_bad_input_exits_2_with_one_line(tmp_path, args, msg):

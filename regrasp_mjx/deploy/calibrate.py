@@ -30,6 +30,11 @@ from regrasp_mjx.io import FileFormatError, atomic_write_json, parse_json
 FORMAT = "regrasp_mjx.camera"
 FORMAT_VERSION = 1
 MIN_VIEWS = 5
+MIN_SPREAD_DEG = 20.0
+"""The least angle between the board's orientations in two views. Parallel boards leave the
+focal length undetermined: six views facing the camera gave fx 12,434 px for 615 at an RMS of
+0.025 px, six within +-5 degrees of one tilt axis 1.9% low, +-10 degrees 0.1% (synthetic 640x480
+views, 2026-12-22), so the reprojection error alone cannot show a bad set."""
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 _DIST_LENGTHS = (4, 5, 8, 12, 14)  # the distortion models OpenCV knows
 
@@ -188,6 +193,7 @@ def calibrate_from_corners(
   min_views: int = MIN_VIEWS,
 ) -> tuple[CameraCalibration, list[float]]:
   """Zhang's method on detected corners; returns the calibration and per-view RMS (px)."""
+  _check_min_views(min_views)
   if len(views) < min_views:
     raise CalibrationError(
       f"only {len(views)} usable view(s) with a complete {board[0]}x{board[1]} board; "
@@ -206,11 +212,32 @@ def calibrate_from_corners(
     raise CalibrationError(f"cv2.calibrateCamera failed: {e.err or e}") from e
   if not (np.all(np.isfinite(K)) and np.all(np.isfinite(dist)) and math.isfinite(rms)):
     raise CalibrationError("calibration diverged (non-finite intrinsics); add more varied views")
+  spread = orientation_spread_deg(rvecs)
+  if spread < MIN_SPREAD_DEG:
+    raise CalibrationError(
+      f"the board's orientations differ by at most {spread:.1f} degrees between views, need "
+      f"{MIN_SPREAD_DEG:g}: tilt it 20-45 degrees between views (parallel boards leave the focal "
+      f"length undetermined: fx came out {K[0, 0]:.0f} px)"
+    )
   per_view = []
   for o, p, r, t in zip(obj_pts, img_pts, rvecs, tvecs, strict=True):
     proj, _ = cv2.projectPoints(o, r, t, K, dist)
     per_view.append(float(np.sqrt(np.mean(np.sum((proj - p) ** 2, axis=-1)))))
   return CameraCalibration(K, dist.reshape(-1)[:5], image_size, rms), per_view
+
+
+def _check_min_views(min_views: int) -> None:
+  if min_views < 3:
+    raise CalibrationError(
+      f"min_views must be >= 3 (Zhang's method needs three views), got {min_views}"
+    )
+
+
+def orientation_spread_deg(rvecs) -> float:
+  """The largest angle between the board's normals in any two views (degrees)."""
+  normals = np.array([cv2.Rodrigues(np.asarray(r, np.float64))[0][:, 2] for r in rvecs])
+  cos = np.clip(normals @ normals.T, -1.0, 1.0)
+  return float(np.degrees(np.arccos(cos.min())))
 
 
 def list_images(paths: Sequence[str | os.PathLike]) -> list[pathlib.Path]:
@@ -242,6 +269,7 @@ def calibrate_images(
   """Reads image files (or folders of them), finds the board in each, and calibrates."""
   if square_mm <= 0 or not math.isfinite(square_mm):
     raise CalibrationError(f"square size must be a positive number of mm, got {square_mm}")
+  _check_min_views(min_views)
   files = list_images(paths)
   size = None
   views, used, skipped = [], [], []
