@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from regrasp_mjx.deploy import run as run_lib
 from regrasp_mjx.deploy.camera import ImageFolderSource, SourceError, open_source
 from regrasp_mjx.deploy.run import ThreadedSource
 
@@ -35,18 +36,31 @@ def test_image_folder_in_sorted_order(tmp_path):
     src.read()
 
 
-def _read_all(src: ThreadedSource, timeout_s: float = 30.0) -> tuple[int, float]:
-  """(frames seen, seconds) until the reader thread has exhausted its source."""
-  t0 = time.monotonic()
-  seen = 0
-  while not src.exhausted and time.monotonic() - t0 < timeout_s:
-    seen += src.poll() is not None
-    time.sleep(0.002)
-  return seen + (src.poll() is not None), time.monotonic() - t0
-
-
 class _LiveFolder(ImageFolderSource):
-  live = True  # stands for a camera: delivers at its own rate, so it is never paced
+  """Stands for a live camera: its frames at its own rate, never paced; a grab fails (None, as
+  cv2's read gives) at the read numbers in ``failing`` and after the folder's last frame."""
+
+  live = True
+
+  def __init__(self, folder, failing=()):
+    super().__init__(folder)
+    self.failing, self.reads, self.delivered = set(failing), 0, 0
+
+  def read(self):
+    self.reads += 1
+    if self.reads in self.failing:
+      return None, time.monotonic()
+    frame, t = super().read()
+    self.delivered += frame is not None
+    return frame, t
+
+
+def _wait(done, timeout_s: float = 30.0) -> float:
+  """Seconds until ``done()``."""
+  t0 = time.monotonic()
+  while not done() and time.monotonic() - t0 < timeout_s:
+    time.sleep(0.002)
+  return time.monotonic() - t0
 
 
 def test_recordings_are_paced_at_fps_live_cameras_not(tmp_path):
@@ -54,14 +68,31 @@ def test_recordings_are_paced_at_fps_live_cameras_not(tmp_path):
   for i, img in enumerate(frames(6)):
     cv2.imwrite(str(tmp_path / f"{i}.png"), img)
   paced = ThreadedSource(open_source(tmp_path), fps=20.0)
-  seen, took = _read_all(paced)
+  took = _wait(lambda: paced.exhausted)
   paced.close()
-  assert paced.error is None and seen >= 1
+  assert paced.error is None
   assert took >= 5 / 20.0  # six frames, five intervals of 1/20 s at least
   live = ThreadedSource(_LiveFolder(tmp_path), fps=1.0)  # paced, it would take 5 s
-  seen, took = _read_all(live)
+  took = _wait(lambda: live.source.delivered == 6)
   live.close()
   assert live.error is None and took < 3.0
+
+
+def test_a_live_camera_survives_failed_grabs_and_reports_a_dead_one(tmp_path, monkeypatch):
+  # One failed grab had ended the camera's reader for the rest of the run, with nothing said.
+  for i, img in enumerate(frames(6)):
+    cv2.imwrite(str(tmp_path / f"{i}.png"), img)
+  flaky = ThreadedSource(_LiveFolder(tmp_path, failing={3, 5}))
+  _wait(lambda: flaky.source.delivered == 6)
+  assert flaky.error is None and not flaky.exhausted and flaky.failed_reads >= 2
+  flaky.close()
+  # A camera that gives nothing stops the reader after LIVE_GIVE_UP_S, naming the camera.
+  monkeypatch.setattr(run_lib, "LIVE_GIVE_UP_S", 0.2)
+  dead = ThreadedSource(_LiveFolder(tmp_path, failing=range(1, 10**6)))
+  took = _wait(lambda: dead.exhausted)
+  dead.close()
+  assert dead.failed_reads > 1 and 0.2 <= took < 10.0
+  assert f"{tmp_path}: no frame for 0.2 s (" in str(dead.error), dead.error
 
 
 def test_video_file_round_trip(tmp_path):

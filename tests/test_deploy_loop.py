@@ -93,9 +93,10 @@ def serving(**kw):
 
 
 @contextlib.contextmanager
-def controller(robot, policy, cfg, impairments=None, seed=0, calibration=None):
+def controller(robot, policy, cfg, impairments=None, seed=0, calibration=None, camera=None):
   """A Controller talking to ``robot`` (its estimator on ``calibration``, by default the robot
-  camera's); yields (controller, tap, log rows)."""
+  camera's; its frames from ``camera``, by default the robot's stream); yields (controller,
+  tap, log rows)."""
   clock = robot.clock
   taps = []
 
@@ -111,7 +112,7 @@ def controller(robot, policy, cfg, impairments=None, seed=0, calibration=None):
     clock=clock,
   )
   rows = []
-  cam = run.UdpFrameSource(robot.camera_address, clock=clock)
+  cam = camera or run.UdpFrameSource(robot.camera_address, clock=clock)
   ep = link.UdpEndpoint(peer=robot.address, receiver=rx, wrap=wrap, clock=clock)
   est = run.MarkerSetup.from_scene(robot.scene).estimator(calibration or robot.camera)
   try:
@@ -862,6 +863,19 @@ def test_frames_without_a_position_are_named_in_the_trial_line(tilt):
   assert run.missed_reasons({"no marker": 2, "marker too small": 5}, {}) == (
     "marker too small 5, no marker 2"
   )
+
+
+def test_a_threaded_camera_is_processed_between_ticks(tilt, tmp_path):
+  # A camera read on a thread (camera.open_source's sources) was polled only at each tick's
+  # start; waiting for a tick, the controller now takes each newest frame within 5 ms.
+  for i in range(6):
+    cv2.imwrite(str(tmp_path / f"{i}.png"), np.full((480, 640, 3), 40 * i, np.uint8))
+  with serving() as robot:
+    cam = run.ThreadedSource(run.camera_lib.open_source(tmp_path), clock=robot.clock, fps=50.0)
+    with controller(robot, tilt, run.ControllerConfig(**FAST), camera=cam) as (ctrl, _, _):
+      ctrl._wait_until(robot.clock() + 0.5)  # one wait: no tick in it
+  assert ctrl.counts["frames"] >= 5, ctrl.counts  # 0 before: the wait only slept
+  assert ctrl._missed == {"no marker": ctrl.counts["frames"]}
 
 
 def test_no_feedback_ever_sends_only_stop(tilt):

@@ -273,6 +273,12 @@ class UdpFrameSource:
     self._sock.close()
 
 
+LIVE_GIVE_UP_S = 2.0
+"""How long a live camera may give no frame (each failed grab retried) before its reader stops
+with an error: a one-off failed grab, common on USB cameras, had ended the camera for the rest
+of the run, every later trial stopping on the lost marker with nothing said."""
+
+
 class ThreadedSource:
   """Reads a ``camera.FrameSource`` on a thread and keeps the newest frame for ``poll``.
 
@@ -300,17 +306,38 @@ class ThreadedSource:
     self._stop = threading.Event()
     self.exhausted = False
     self.error: Exception | None = None
+    """What ended the reading thread early (a camera that gave no frame for LIVE_GIVE_UP_S)."""
+    self.failed_reads = 0
+    """A live camera's grabs that gave no frame (each retried)."""
     self._thread = threading.Thread(target=self._run, name="camera", daemon=True)
     self._thread.start()
 
   def _run(self) -> None:
+    live, failing_since = self.source.live, None
     try:
       while not self._stop.is_set():
         t0 = self.clock()
-        image, _ = self.source.read()
-        if image is None:
+        try:
+          image, _ = self.source.read()
+          failure: Exception | None = None
+        except camera_lib.SourceError as e:  # a RealSense timeout, say: a live camera retries
+          if not live:
+            raise
+          image, failure = None, e
+        if image is None and not live:  # a recording has ended
           self.exhausted = True
           return
+        if image is None:  # a live camera's missed grab: retried, for up to LIVE_GIVE_UP_S
+          self.failed_reads += 1
+          failing_since = t0 if failing_since is None else failing_since
+          if t0 - failing_since > LIVE_GIVE_UP_S:
+            raise camera_lib.SourceError(
+              f"{self.source.name}: no frame for {LIVE_GIVE_UP_S:g} s ({self.failed_reads} "
+              f"failed reads{'; last: ' + str(failure) if failure else ''})"
+            )
+          self._stop.wait(0.005 / getattr(self.clock, "factor", 1.0))
+          continue
+        failing_since = None
         with self._lock:
           self._newest = Frame(image, self.clock(), self._seq, self.clock())
           self._seq += 1
@@ -791,6 +818,8 @@ class TrialSummary:
   """Frames the marker estimator refused (a size other than the calibration's, say)."""
   frame_error: str = ""
   """Why, for the last of them ("" when none)."""
+  camera_error: str = ""
+  """What stopped the camera's reader, if it stopped ("" while it reads)."""
   missed: str = ""
   """Why frames the estimator read gave no position, most frequent first with their counts
   and the last such reason in full (``"pose off the rail 12 (last: pose off the rail (x 0.2
@@ -815,6 +844,7 @@ class TrialSummary:
       )
       + (f", {self.bad_frames} frames refused: {self.frame_error}" if self.bad_frames else "")
       + (f", missed: {self.missed}" if self.missed else "")
+      + (f", camera stopped: {self.camera_error}" if self.camera_error else "")
     )
 
 
@@ -1198,8 +1228,11 @@ class Controller:
       rest = t - self.clock()
       if rest <= 0:
         return
-      if self._fd is None:
-        self.clock.sleep(min(rest, 0.005 * self.clock.factor))
+      if self._fd is None:  # a camera read on a thread: its newest frame, 5 ms after at most
+        self._process_frames()
+        rest = t - self.clock()
+        if rest > 0:
+          self.clock.sleep(min(rest, 0.005 * self.clock.factor))
         continue
       ready, _, _ = select.select([self._fd], [], [], self.clock.wall(rest))
       if ready:
@@ -1470,6 +1503,7 @@ class Controller:
       bad_frames=self.counts["bad_frames"] - bad_frames0,
       frame_error=self.frame_error if self.counts["bad_frames"] > bad_frames0 else "",
       missed=missed_reasons(self._missed, self._missed_last),
+      camera_error=str(getattr(self.camera, "error", None) or ""),
     )
 
 
