@@ -1057,6 +1057,22 @@ def test_ctrl_c_during_teleop_record_saves_the_kept_episodes(tmp_path):
 # Teleoperated demonstrations.
 
 
+@pytest.mark.parametrize("offset_s", [3600.0, -3600.0])
+def test_a_recorder_takes_a_glove_on_another_clock_with_an_estimated_offset(offset_s):
+  # A glove on another machine stamps its packets with that machine's clock: the recorder's
+  # fixed offset 0 (one host) drops every one as stale or from the future; --clock-offset-s auto
+  # estimates the offset and takes them.
+  for clock_offset_s, want in [(0.0, 0), (None, 5)]:
+    with teleop.Recorder(EnvConfig(), clock_offset_s=clock_offset_s) as rec:
+      with link.UdpEndpoint(peer=rec.address, clock=lambda: time.monotonic() + offset_s) as glove:
+        for i in range(5):
+          glove.send(protocol.Glove(0.01 * i))
+          time.sleep(0.002)
+        time.sleep(0.05)
+        got = rec.link.recv(0.0)
+    assert len(got) == want, (clock_offset_s, rec.link.counts)
+
+
 @pytest.fixture(scope="module")
 def teleop_recording(tmp_path_factory):
   """An operator (the scripted expert, watching the twin) streams GLOVE packets over UDP to a

@@ -246,6 +246,7 @@ class Recorder:
     clock: run.ScaledClock | None = None,
     neutral_rad: float = 0.03,
     glove_timeout_s: float = 0.1,
+    clock_offset_s: float | None = 0.0,
   ):
     from regrasp_mjx.config import EnvConfig
     from regrasp_mjx.sim import RegraspSim
@@ -256,7 +257,10 @@ class Recorder:
     self.rng = np.random.default_rng(seed)
     self.neutral_rad, self.glove_timeout_s = neutral_rad, glove_timeout_s
     receiver = protocol.Receiver(
-      glove_timeout_s, types=[protocol.MsgType.GLOVE], clock_offset_s=0.0, clock=self.clock
+      glove_timeout_s,
+      types=[protocol.MsgType.GLOVE],
+      clock_offset_s=clock_offset_s,  # None: estimated, for a glove on another host's clock
+      clock=self.clock,
     )
     self.link = link.UdpEndpoint(bind, receiver=receiver, clock=self.clock)
     self.recording = False
@@ -407,6 +411,13 @@ def main(argv: Sequence[str] | None = None) -> int:
   r.add_argument("--timeout-s", type=float, default=600.0)
   r.add_argument("--only-success", action="store_true", help="keep successful episodes only")
   r.add_argument("--obs-velocities", action="store_true", help="record the 6-D observation")
+  r.add_argument(
+    "--clock-offset-s",
+    type=run.clock_offset_arg,
+    default=0.0,
+    help="recorder minus glove clock, s: 0 on one host (default), 'auto' to estimate it (a "
+    "glove on another machine, whose clock would make every packet stale or from the future)",
+  )
   for q in (g, k, r):
     q.add_argument("--realtime-factor", type=float, default=1.0)
   args = p.parse_args(argv)
@@ -421,7 +432,13 @@ def main(argv: Sequence[str] | None = None) -> int:
       cfg = EnvConfig(object=args.object, obs_velocities=args.obs_velocities)
       host = run.host_arg(args.host)
       try:
-        rec = Recorder(cfg, bind=(host, args.port), seed=args.seed, clock=clock)
+        rec = Recorder(
+          cfg,
+          bind=(host, args.port),
+          seed=args.seed,
+          clock=clock,
+          clock_offset_s=args.clock_offset_s,
+        )
       except OSError as e:  # EADDRNOTAVAIL (not this host's address), EADDRINUSE (a taken port)
         raise ValueError(
           f"--host {args.host} --port {args.port}: cannot bind ({run.os_reason(e)})"
