@@ -105,6 +105,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
         argv += [flag, v]
     return deploy + argv
 
+  no_marker = ok_deploy[: ok_deploy.index("--marker")] + ["--camera", folder]
   sim = [sys.executable, "-m", "regrasp_mjx.deploy.simrobot", "--duration-s", "0.5"]
   fit_slide = [sys.executable, "-m", "regrasp_mjx.deploy.slide"]
   teleop = [sys.executable, "-m", "regrasp_mjx.deploy.teleop"]
@@ -202,6 +203,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (deploy_with(seed="-1"), "--seed must be an integer in [0, "),
     (deploy_with(realtime_factor="0"), "realtime factor"),
     (deploy_with(camera_fps="nan"), "--camera-fps must be finite and > 0, got nan"),
+    (deploy + no_marker, "needs --marker: without it the marker setup is the simulated robot's"),
     (deploy_with(marker=str(d / "marker_str_size.json")), marker_size + ("got '50'",)),
     (deploy_with(marker=str(d / "marker_null_size.json")), marker_size + ("got None",)),
     (

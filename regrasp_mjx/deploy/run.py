@@ -1656,7 +1656,11 @@ def build_parser() -> argparse.ArgumentParser:
   )
   p.add_argument("--camera", required=True, help="udp:HOST:PORT or a camera.open_source spec")
   p.add_argument("--calibration", required=True, help="camera.json (intrinsics)")
-  p.add_argument("--marker", help="marker setup JSON (default: the simulated robot's scene)")
+  p.add_argument(
+    "--marker",
+    help="marker setup JSON (simrobot --write-setup writes one); required with a camera, "
+    "default with a udp: camera the simulated robot's scene",
+  )
   p.add_argument("--trials", type=int, default=1)
   p.add_argument("--goals", help="comma-separated goals in mm (default: random, seeded)")
   p.add_argument("--seed", type=int, default=0, help="seed of the goals and the robot's trials")
@@ -1755,6 +1759,11 @@ def main(argv: Sequence[str] | None = None) -> int:
       check_policy(policy)
     except ValueError as e:
       raise ValueError(f"policy {args.policy}: {e}") from None
+    if not args.marker and not args.camera.startswith("udp:"):
+      raise ValueError(
+        f"--camera {args.camera} needs --marker: without it the marker setup is the simulated "
+        "robot's scene (its camera's pose, marker id 7), which fits only its udp: stream"
+      )
     calib = CameraCalibration.load(args.calibration)
     if args.marker:
       setup = MarkerSetup.load(args.marker)
