@@ -128,7 +128,8 @@ class RegraspEnv(Env):
     """(next state, stepped state): a finished episode restarts from ``reset(key)``.
 
     The stepped state keeps the finished episode's reward, done, metrics and final observation
-    for the learner; the next state is what the following step starts from.
+    for the learner; the next state is what the following step starts from (its info too: the
+    new episode's goal, no truncation).
     """
     stepped = self.step(state, action)
     fresh = self.reset(key)
@@ -137,6 +138,9 @@ class RegraspEnv(Env):
     nxt = stepped.replace(
       pipeline_state=jax.tree.map(reset_or, fresh.pipeline_state, stepped.pipeline_state),
       obs=reset_or(fresh.obs, stepped.obs),
+      info={
+        k: reset_or(fresh.info[k], v) if k in fresh.info else v for k, v in stepped.info.items()
+      },
     )
     return nxt, stepped
 
