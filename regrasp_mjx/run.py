@@ -201,8 +201,8 @@ def compile_fns(trainer: training.Trainer, state, meanwhile=None, free=None):
       out = lowered.compile()
     except jax.errors.JaxRuntimeError as e:  # XLA's autotuner runs kernels on the batch's buffers
       raise out_of_memory(e, f"compiling {what}", cfg) or e from None
+    check_fits(program_bytes(out, resident), free, what, cfg)  # XLA's analysis: part of it
     done.append(time.perf_counter())
-    check_fits(program_bytes(out, resident), free, what, cfg)
     return out
 
   with ThreadPoolExecutor(2) as pool:
