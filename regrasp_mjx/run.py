@@ -83,7 +83,8 @@ class RunResult:
   """Seconds of the host loop's own work: logging, checkpoints, the plot and the export."""
   setup_s: float = 0.0
   """Seconds from the call to the start of compiling: the backend's start, the model's build
-  and transfer, the state's trace and the run folder (and a checkpoint's load on resume)."""
+  and transfer, the state's trace and the run folder (and a checkpoint's load on resume); and
+  the time the fresh state, made while the programs compile, took beyond them."""
   backend_s: float = 0.0
   """The part of ``setup_s`` spent starting jax's backend (on a GPU: the CUDA context), or
   waiting for it: train.py starts it during its imports (``cmdline.start_jax``), so this is
@@ -498,6 +499,9 @@ def _train(cfg, run_dir, resume, progress, log, held, made) -> RunResult:
     )
     # The evaluation ran from evaluated_at - eval_s; the compiling ended at t0 + compile_s.
     overlap_s = max(0.0, min(evaluated_at, t0 + compile_s) - (evaluated_at - eval_s))
+    # The fresh state (made while the programs compile) ready only after them, on a loaded
+    # machine: set-up time, which no other part counts.
+    setup_s += max(0.0, (evaluated_at - eval_s) - (t0 + compile_s))
   else:  # a resumed run; one with nothing left to train compiles nothing
     nothing = (None, None, None, 0.0)
     todo = start_epoch < end_epoch
