@@ -260,7 +260,7 @@ class EnvConfig:
     if self.goal_max_mm + self.grip_radius_mm >= self.support_mm:
       raise ValueError(
         f"goal_max_mm {self.goal_max_mm} plus grip_radius_mm {self.grip_radius_mm} must be below "
-        f"{self.support_mm:g} mm, where the {self.object} leaves the {self.palm} palm (support_mm)"
+        f"{self.support_mm:g} mm, where the {self.object} leaves the palm ({self.palm}: support_mm)"
       )
     _check_finite(
       self,

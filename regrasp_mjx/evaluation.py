@@ -967,7 +967,7 @@ class Evaluator:
         if max(abs(g) for g in grid.goals_mm) >= reach:
           raise ValueError(
             f"goals must lie within +-{reach:g} mm for the {obj} (where its grip window leaves "
-            f"the {base.palm} palm), got {list(grid.goals_mm)}"
+            f"the palm, {base.palm}), got {list(grid.goals_mm)}"
           )
     check_host_memory(grid, len(policies), base.episode_steps + base.settle_steps)
     groups = _groups(policies)

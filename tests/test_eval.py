@@ -179,6 +179,11 @@ def test_bad_grids_rejected_by_the_cli():
       {},
     ),
     "unknown object 'anvil'": (["--objects", "cuboid", "anvil"], {}),
+    # The cuboid leaves the pads at 135 mm: a goal whose grip window reaches past it, refused.
+    "goals must lie within +-125 mm for the cuboid": (
+      ["--goals", "130", "--objects", "cuboid"],
+      {},
+    ),
     "no such run folder, checkpoint or policy file": (["no/such/run"], {}),
     "--video needs an OpenGL backend": (["--video", "1", "--objects", "cuboid"], no_gl),
   }
