@@ -32,6 +32,14 @@ class StepResult:
   distance_mm: float
 
 
+_DIVERGED = (
+  mujoco.mjtWarning.mjWARN_BADQPOS,
+  mujoco.mjtWarning.mjWARN_BADQVEL,
+  mujoco.mjtWarning.mjWARN_BADQACC,
+)
+"""The warnings MuJoCo counts when it resets a diverged state (``RegraspSim.diverged``)."""
+
+
 class RegraspSim:
   """The paper's MDP on MuJoCo C; ``reset`` then ``step(action)`` like the MJX env."""
 
@@ -72,6 +80,15 @@ class RegraspSim:
     mujoco.mj_forward(self.m, self.d)
     self._meas = [self._measure()] * (cfg.obs_delay_steps + 1)
     return self.observation()
+
+  @property
+  def diverged(self) -> bool:
+    """Whether the physics went non-finite since the episode's reset. MuJoCo's C step resets a
+    state with a NaN, infinite or huge qpos, qvel or qacc to the model's initial one and counts
+    a warning (``mjWARN_BADQPOS/QVEL/QACC``), so the state itself stays finite: the object
+    would be back at the palm's centre and the episode go on. ``step`` ends the episode as
+    non-finite instead, as the MJX environment does."""
+    return any(self.d.warning[int(w)].number > 0 for w in _DIVERGED)
 
   @property
   def object_mm(self) -> float:
@@ -136,7 +153,7 @@ class RegraspSim:
     else:  # one substep at a time: the object's friction is the static or the sliding one
       for _ in range(cfg.n_substeps):
         self.substep()
-    finite = bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all())
+    finite = bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()) and not self.diverged
     self._meas = self._meas[1:] + [self._measure()]
     obj_mm = self.object_mm if finite else 0.0
     self.step_count += 1
@@ -163,5 +180,5 @@ class RegraspSim:
       dropped=bool(out.dropped) and finite,
       truncated=bool(out.truncated) and finite,
       nonfinite=not finite,
-      distance_mm=float(out.distance_mm),
+      distance_mm=float(out.distance_mm) if finite else 0.0,  # as the MJX environment's
     )

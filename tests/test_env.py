@@ -73,6 +73,15 @@ def test_nonfinite_state_ends_episode_with_finite_reward(cuboid_env, vstep):
   assert float(metrics["success"][2]) == 0.0
   obs = jax.vmap(env._observe)(tasks)
   assert np.isfinite(np.array(obs)).all()
+  # The C twin ends such an episode alike, its metrics masked as MJX's (distance 0, not |goal|).
+  from regrasp_mjx.sim import RegraspSim
+
+  twin = RegraspSim(env.cfg, seed=1)
+  twin.reset(goal_mm=40.0)
+  twin.d.qvel[0] = np.nan
+  r = twin.step(0)
+  assert r.done and r.nonfinite and not r.success and r.reward == 0.0 and r.distance_mm == 0.0, r
+  assert float(metrics["distance_mm"][2]) == 0.0 and np.isfinite(r.obs).all()
 
 
 def test_observation_delay_and_noise():

@@ -466,8 +466,9 @@ class SimRobot:
     return [float(y) for y in np.interp(times, ts, ys)], weights
 
   def _finite(self) -> bool:
+    """Finite and not reset by MuJoCo since the trial began (``RegraspSim.diverged``)."""
     d = self.sim.d
-    return bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all())
+    return bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()) and not self.sim.diverged
 
   # -- messages --------------------------------------------------------------------------------
 
