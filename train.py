@@ -92,21 +92,23 @@ def build_config(args) -> TrainConfig:
   if args.algo:
     ov.setdefault("top", {})["algo"] = args.algo
   env_ov = ov.setdefault("env", {})
-  shortcuts = (("object", "object", args.object), ("friction", "friction_range", args.friction))
-  shortcuts += (("mass", "mass_range_g", args.mass),)
-  for flag, field, value in shortcuts:
-    if value is None:
-      continue
+  given = [
+    (flag, field, tuple(value) if isinstance(value, list) else value)
+    for flag, field, value in (
+      ("--object", "object", args.object),
+      ("--friction", "friction_range", args.friction),
+      ("--mass", "mass_range_g", args.mass),
+    )
+    if value is not None
+  ]
+  for flag, field, value in given:
     if field in env_ov:
-      raise ValueError(f"--{flag} and --env.{field.replace('_', '-')} set the same field; give one")
-    env_ov[field] = tuple(value) if isinstance(value, list) else value
-  config.check_env_flags(  # so that an error names --friction, not --env.friction-range
+      raise ValueError(f"{flag} and --env.{field.replace('_', '-')} set the same field; give one")
+    env_ov[field] = value
+  # Each checked alone, so that an error names --friction, not --env.friction-range.
+  config.check_env_flags(
     env_ov.get("object", "cuboid"),
-    [
-      (f"--{flag}", " ".join(f"{v:g}" for v in value), {field: tuple(value)})
-      for flag, field, value in shortcuts[1:]
-      if value is not None
-    ],
+    [(flag, cli.show_value(value), {field: value}) for flag, field, value in given],
   )
   cfg = PRESETS[args.preset or "cpu"](**({"algo": args.algo} if args.algo else {}))
   return cli.apply(cfg, ov)  # each section's check, its message led by the flag
@@ -189,10 +191,7 @@ def main(argv=None) -> int:
   from regrasp_mjx import run
 
   try:
-    try:
-      res = run.train(cfg, out, resume=args.resume is not None, progress=not args.no_progress)
-    except jax.errors.JaxRuntimeError as e:  # out of memory while it ran: one line too
-      raise run.out_of_memory(e, "training", cfg) or e from None
+    res = run.train(cfg, out, resume=args.resume is not None, progress=not args.no_progress)
   except (ValueError, OSError, run.TrainingError) as e:  # OSError: a full disk, say
     if args.resume is None and args.out is None:  # the default folder made above, if still empty
       with contextlib.suppress(OSError):

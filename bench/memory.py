@@ -42,7 +42,7 @@ def main(argv=None) -> None:
   trainer = training.make_trainer(cfg)
   template = training.jit_init(trainer).eval_shape(training.seed_keys(cfg))
   per_env = run.tree_bytes(template.env_state) / (cfg.seeds * cfg.num_envs)
-  states = int(run.tree_bytes(template) + per_env * cfg.seeds * cfg.eval_envs)
+  states = run.states_bytes(template, cfg)
   t0 = time.perf_counter()
   epoch, evaluate, _, _ = run.compile_fns(trainer, template, free=free)
   compile_s = time.perf_counter() - t0

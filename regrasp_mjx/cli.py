@@ -60,9 +60,9 @@ def _kind(tp):
   return {"type": tp}
 
 
-def _show(v) -> str:
+def show_value(v) -> str:
   if isinstance(v, tuple):
-    return " ".join(_show(x) for x in v)
+    return " ".join(show_value(x) for x in v)
   if isinstance(v, float):
     return f"{v:g}"
   return str(v) if v != "" else "''"
@@ -82,7 +82,7 @@ def preset_values(section: str, name: str) -> str:
     by_algo = {}
     for algo in config_lib.ALGOS:
       cfg = _preset(pname, algo)
-      by_algo[algo] = _show(getattr(cfg if section == "top" else getattr(cfg, section), name))
+      by_algo[algo] = show_value(getattr(cfg if section == "top" else getattr(cfg, section), name))
     base = by_algo[config_lib.ALGOS[0]]
     rest = [f"{a}: {v}" for a, v in by_algo.items() if v != base]
     seen[pname] = f"{base} ({', '.join(rest)})" if rest else base

@@ -80,8 +80,19 @@ EVAL_SEED_OFFSET = 1_000_003
 MAX_SEED = 2**31
 """Seeds, evaluation's included, stay below this (a PRNG key's int32 range)."""
 
+_INT_FIELDS = {
+  "episode_steps": 1,
+  "settle_steps": 0,
+  "obs_delay_steps": 0,
+  "solver_iterations": 1,  # 0 ignores the contacts: 349 m in 0.5 s (bench/experiments/env_limits.py)
+  "ls_iterations": 1,
+  "c_ls_iterations": 1,
+}
+"""EnvConfig's integer fields and their least values."""
 MAX_SIM_DT = 0.01
-"""The longest physics step: half MuJoCo's default contact time constant (solref 0.02 s)."""
+"""The longest physics step: half MuJoCo's default contact time constant (solref 0.02 s); at
+0.02 s the cuboid held below its friction angle was thrown 170 mm off the palm in 17 control
+steps (``bench/experiments/env_limits.py``)."""
 MAX_SUBSTEPS = 1000
 """The most physics steps a control step may take (ctrl_dt / sim_dt): a sim_dt typed as 1e-30 is
 refused here, not after minutes of compiling (the paper's task takes 5)."""
@@ -121,7 +132,7 @@ class EnvConfig:
   """Gamma (dropped) is set when |O_p - G_p| > drop_distance_mm (the paper's), or when the
   object has slid off the palm: |O_p| > support_mm, where it touches no palm surface and falls
   (the paper's rule alone let an object that fell off and swung back under the palm on its
-  slide joints count as gripped at the goal, 270 mm below it)."""
+  slide joints count as gripped at the goal, 271 mm below it)."""
   drop_penalty: float = 10000.0
   """lambda: the reward is -(1 - Gamma)|O_p - G_p| - lambda Gamma, distances in mm."""
   tilt_shaping: float = 0.0
@@ -205,8 +216,12 @@ class EnvConfig:
       )
     _check_finite(self, ("wrist_step_rad", "grip_radius_mm", "drop_distance_mm"), strict=True)
     _check_finite(self, ("drop_penalty", "goal_min_mm", "goal_max_mm"))
-    if self.episode_steps < 1:
-      raise ValueError(f"episode_steps must be >= 1, got {self.episode_steps}")
+    for name, low in _INT_FIELDS.items():
+      v = getattr(self, name)
+      if not isinstance(v, numbers.Integral) or isinstance(v, bool):
+        raise ValueError(f"{name} must be an integer, got {v!r}")
+      if v < low:
+        raise ValueError(f"{name} must be >= {low}, got {v}")
     if not 0 <= self.goal_min_mm <= self.goal_max_mm:
       raise ValueError(
         f"need 0 <= goal_min_mm <= goal_max_mm, got {self.goal_min_mm}, {self.goal_max_mm}"
@@ -227,17 +242,6 @@ class EnvConfig:
         raise ValueError(
           f"static_friction_ratio_range must satisfy 1 <= lo <= hi <= 3, got {lo}, {hi}"
         )
-    ints = ("episode_steps", "settle_steps", "obs_delay_steps")
-    for name in ints + ("solver_iterations", "ls_iterations", "c_ls_iterations"):
-      v = getattr(self, name)
-      if not isinstance(v, numbers.Integral) or isinstance(v, bool):
-        raise ValueError(f"{name} must be an integer, got {v!r}")
-    for name in ("settle_steps", "obs_delay_steps"):
-      if getattr(self, name) < 0:
-        raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-    for name in ("solver_iterations", "ls_iterations", "c_ls_iterations"):
-      if getattr(self, name) < 1:  # 0: the solver ignores the contacts (349 m in 0.5 s, C twin)
-        raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
     if self.sim_dt > MAX_SIM_DT:
       raise ValueError(
         f"sim_dt must be <= {MAX_SIM_DT} s, got {self.sim_dt}: MuJoCo's contacts (time constant "

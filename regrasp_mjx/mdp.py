@@ -228,7 +228,8 @@ def randomize(base: PhysicsParams, ids: ModelIds, friction, mass_g, xp: Any = np
   translational part of ``body_invweight0``, which sets the contacts' softness, and its slide
   dofs' ``dof_invweight0``) scale as ``mj_setConst`` would set them, and the subtree masses of
   its ancestors below the world follow. Not recomputed: the wrist dof's ``dof_invweight0`` (the
-  softness of the wrist's joint limit only; 94.6 where ``mj_setConst`` gives 63.7 at 2 kg), the
+  softness of the wrist's joint limit only; 94.6 where ``mj_setConst`` gives 63.7 at 2 kg:
+  ``bench/experiments/env_limits.py``), the
   world's subtree mass, and the rotational part of ``body_invweight0``, which condim-3 contacts
   do not read.
   """

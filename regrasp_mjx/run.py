@@ -102,6 +102,13 @@ def tree_bytes(tree) -> int:
   return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree))
 
 
+def states_bytes(template, cfg: TrainConfig) -> int:
+  """Bytes of a run's states alone, over all devices: the training state ``template`` and the
+  evaluation's environment states (as many bytes an environment as training's)."""
+  per_env = tree_bytes(template.env_state) / (cfg.seeds * cfg.num_envs)
+  return int(tree_bytes(template) + per_env * cfg.seeds * cfg.eval_envs)
+
+
 def free_device_bytes() -> int | None:
   """Bytes one device can still allocate: a GPU's allocator limit less what it holds; on the
   CPU the host's available memory shared by its devices. None where unknown."""
@@ -132,12 +139,21 @@ def check_fits(need: int | None, free: int | None, what: str, cfg: TrainConfig) 
   kernel's out-of-memory kill (the CPU) after compiling, with nothing said."""
   if need is None or free is None or need <= free:
     return
-  where = f"{jax.devices()[0].platform.upper()} memory" + (
-    " per device" if jax.local_device_count() > 1 else ""
-  )
+  per_device = " per device" if jax.local_device_count() > 1 else ""
   raise ValueError(
-    f"{what}: {need / 2**30:.2f} GiB of {where} needed, {free / 2**30:.2f} GiB free; use "
-    f"fewer environments (--num-envs {cfg.num_envs}, --eval-envs {cfg.eval_envs}, "
+    f"{what}: {need / 2**30:.2f} GiB of {_memory()}{per_device} needed, {free / 2**30:.2f} GiB "
+    f"free; {_fewer_environments(cfg)}"
+  )
+
+
+def _memory() -> str:
+  return f"{jax.devices()[0].platform.upper()} memory"
+
+
+def _fewer_environments(cfg: TrainConfig) -> str:
+  """The advice of every out-of-memory error: the flags that size a run, with their values."""
+  return (
+    f"use fewer environments (--num-envs {cfg.num_envs}, --eval-envs {cfg.eval_envs}, "
     f"--seeds {cfg.seeds})"
   )
 
@@ -150,10 +166,7 @@ def out_of_memory(e: Exception, what: str, cfg: TrainConfig) -> ValueError | Non
     return None
   found = re.search(r"Out of memory while trying to allocate [\d.]+ ?\w+", text)
   why = found.group(0) if found else text.splitlines()[0]
-  return ValueError(
-    f"{what}: out of {jax.devices()[0].platform.upper()} memory ({why}); use fewer environments "
-    f"(--num-envs {cfg.num_envs}, --eval-envs {cfg.eval_envs}, --seeds {cfg.seeds})"
-  )
+  return ValueError(f"{what}: out of {_memory()} ({why}); {_fewer_environments(cfg)}")
 
 
 def compile_fns(trainer: training.Trainer, state, meanwhile=None, free=None):
@@ -396,9 +409,11 @@ def train(
   held, made = [], []  # the lock's file; what this process wrote before its first checkpoint
   try:
     return _train(cfg, run_dir, resume, progress, log, held, made)
-  except BaseException:
+  except BaseException as e:
     if held and made:  # a new run refused or failed before it saved anything: nothing left
       _remove_unstarted(run_dir, made, remove_folder=not existed)
+    if isinstance(e, jax.errors.JaxRuntimeError) and (oom := out_of_memory(e, "training", cfg)):
+      raise oom from None  # while it ran (compile_fns names its programs' own)
     raise
   finally:
     for f in held:
@@ -441,9 +456,7 @@ def _train(cfg, run_dir, resume, progress, log, held, made) -> RunResult:
   # Before anything is made: the states alone (training's and the evaluation's environments);
   # each compiled program is checked against the same figure by XLA's own account.
   free = free_device_bytes()
-  per_env = tree_bytes(template.env_state) / (cfg.seeds * cfg.num_envs)
-  states = tree_bytes(template) + per_env * cfg.seeds * cfg.eval_envs
-  check_fits(int(states / n_dev), free, "the environments' states alone", cfg)
+  check_fits(states_bytes(template, cfg) // n_dev, free, "the environments' states alone", cfg)
   run_dir.mkdir(parents=True, exist_ok=True)
   held.append(io.lock_folder(run_dir, "run folder"))
   if not resume and (run_dir / "config.json").exists():  # train.py checks earlier, a race later

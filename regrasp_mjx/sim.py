@@ -91,6 +91,12 @@ class RegraspSim:
     return any(self.d.warning[int(w)].number > 0 for w in _DIVERGED)
 
   @property
+  def finite(self) -> bool:
+    """The physics state is finite and was not reset by MuJoCo for diverging (``diverged``)."""
+    d = self.d
+    return bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()) and not self.diverged
+
+  @property
   def object_mm(self) -> float:
     """True O_p in mm."""
     return float(self.d.qpos[self.ids.object_y_qpos] * 1000.0)
@@ -153,7 +159,7 @@ class RegraspSim:
     else:  # one substep at a time: the object's friction is the static or the sliding one
       for _ in range(cfg.n_substeps):
         self.substep()
-    finite = bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()) and not self.diverged
+    finite = self.finite
     self._meas = self._meas[1:] + [self._measure()]
     obj_mm = self.object_mm if finite else 0.0
     self.step_count += 1

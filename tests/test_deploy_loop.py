@@ -860,9 +860,9 @@ def test_frames_without_a_position_are_named_in_the_trial_line(tilt):
   assert f", missed: pose off the rail {s.frames} (last: pose off the rail (x " in s.line(), (
     s.line()
   )
-  assert run.missed_reasons({"no marker": 2, "marker too small": 5}, {}) == (
-    "marker too small 5, no marker 2"
-  )
+  assert run.missed_reasons(
+    {"no marker": (2, "no marker"), "marker too small": (5, "marker too small")}
+  ) == ("marker too small 5, no marker 2")
 
 
 def test_a_threaded_camera_is_processed_between_ticks(tilt, tmp_path):
@@ -875,7 +875,7 @@ def test_a_threaded_camera_is_processed_between_ticks(tilt, tmp_path):
     with controller(robot, tilt, run.ControllerConfig(**FAST), camera=cam) as (ctrl, _, _):
       ctrl._wait_until(robot.clock() + 0.5)  # one wait: no tick in it
   assert ctrl.counts["frames"] >= 5, ctrl.counts  # 0 before: the wait only slept
-  assert ctrl._missed == {"no marker": ctrl.counts["frames"]}
+  assert ctrl._missed == {"no marker": (ctrl.counts["frames"], "no marker")}
 
 
 def test_no_feedback_ever_sends_only_stop(tilt):

@@ -848,14 +848,13 @@ class TrialSummary:
     )
 
 
-def missed_reasons(counts: dict[str, int], last: dict[str, str], most: int = 3) -> str:
-  """``TrialSummary.missed`` from per-reason counts (the reason up to its measured values)
-  and each reason's last full text."""
-  top = sorted(counts.items(), key=lambda kv: -kv[1])[:most]
-  parts = [
-    f"{k} {n}" + (f" (last: {last[k]})" if last.get(k, k) != k else "") if i == 0 else f"{k} {n}"
-    for i, (k, n) in enumerate(top)
-  ]
+def missed_reasons(missed: dict[str, tuple[int, str]], most: int = 3) -> str:
+  """``TrialSummary.missed`` from reason (up to its measured values) -> (count, last full
+  text), the most frequent first; the first's last text where it says more."""
+  top = sorted(missed.items(), key=lambda kv: -kv[1][0])[:most]
+  parts = [f"{key} {n}" for key, (n, _) in top]
+  if top and top[0][1][1] != top[0][0]:
+    parts[0] += f" (last: {top[0][1][1]})"
   return ", ".join(parts)
 
 
@@ -1115,8 +1114,7 @@ class Controller:
     self._acks: list[tuple[protocol.Message, protocol.Ack]] = []
     self.frame_error = ""
     """Why the marker estimator refused the last frame it refused."""
-    self._missed: dict[str, int] = {}  # this trial's frames without a position, by reason
-    self._missed_last: dict[str, str] = {}
+    self._missed: dict[str, tuple[int, str]] = {}  # this trial's frames without a position
     # frames, detected, frame_s, estimate_s, latency, frame_cpu_s
     self._frame_stats = [0, 0, 0.0, 0.0, math.nan, 0.0]
     self._fd = camera.fileno() if hasattr(camera, "fileno") else None
@@ -1197,13 +1195,11 @@ class Controller:
     st[3] += t2 - t1
     st[4] = self.clock() - frame.t_capture
     pos = est.position_mm
-    found = est.detected and pos is not None and math.isfinite(pos) and abs(pos) < 1000.0
-    if not found:
+    if not (est.detected and pos is not None and math.isfinite(pos) and abs(pos) < 1000.0):
       why = est.reason or ("position out of range" if est.detected else "no marker")
-      key = why.split(" (", 1)[0]
-      self._missed[key] = self._missed.get(key, 0) + 1
-      self._missed_last[key] = why
-    if found:
+      count, _ = self._missed.get(key := why.split(" (", 1)[0], (0, ""))
+      self._missed[key] = (count + 1, why)
+    else:
       st[1] += 1
       self.counts["detected"] += 1
       # The recent detections: the last fit_frames, none more than 4 hold times older than the
@@ -1285,7 +1281,7 @@ class Controller:
     self.safety.reset(t_start)
     self._frame_stats = [0, 0, 0.0, 0.0, math.nan, 0.0]
     bad_frames0 = self.counts["bad_frames"]
-    self._missed, self._missed_last = {}, {}
+    self._missed = {}
 
     phase, target, grip = Phase.APPROACH, math.nan, 0.0
     start_rad: float | None = None
@@ -1502,7 +1498,7 @@ class Controller:
       slide_ratio=ratio,
       bad_frames=self.counts["bad_frames"] - bad_frames0,
       frame_error=self.frame_error if self.counts["bad_frames"] > bad_frames0 else "",
-      missed=missed_reasons(self._missed, self._missed_last),
+      missed=missed_reasons(self._missed),
       camera_error=str(getattr(self.camera, "error", None) or ""),
     )
 

@@ -465,11 +465,6 @@ class SimRobot:
     times, weights = shutter(t, e, r, travel, self.renderer.camera.image_size[1])
     return [float(y) for y in np.interp(times, ts, ys)], weights
 
-  def _finite(self) -> bool:
-    """Finite and not reset by MuJoCo since the trial began (``RegraspSim.diverged``)."""
-    d = self.sim.d
-    return bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()) and not self.sim.diverged
-
   # -- messages --------------------------------------------------------------------------------
 
   def _receive(self, now: float) -> None:
@@ -543,7 +538,7 @@ class SimRobot:
     if tr is None:
       return
     self._advance_to(now)
-    tr.final_mm = self.sim.object_mm if self._finite() else math.nan
+    tr.final_mm = self.sim.object_mm if self.sim.finite else math.nan
     tr.final_error_mm = abs(tr.final_mm - tr.goal_mm)
     ok = tr.gripped and not tr.left_palm
     tr.success = ok and tr.final_error_mm <= self.env_cfg.grip_radius_mm
@@ -562,7 +557,7 @@ class SimRobot:
     self._advance_to(t)
     sim, cfg, ecfg = self.sim, self.cfg, self.env_cfg
     self.counts["ticks"] += 1
-    finite = self._finite()
+    finite = self.sim.finite
     angle = sim.wrist_rad if finite else 0.0
     timed_out = self._armed and t - self._t_command > cfg.command_timeout_s
     if timed_out and not self._timed_out:
@@ -619,7 +614,7 @@ class SimRobot:
     # sim_dt early): stamped, and sent, from there, it shows the object exactly where it was
     # at its stamp (stamped at t, a frame without an exposure showed it 2 ms stale on average).
     t = self._t_phys
-    ys, weights = self._exposed_positions(t) if self._finite() else ([math.nan], None)
+    ys, weights = self._exposed_positions(t) if self.sim.finite else ([math.nan], None)
     try:
       img = self.renderer.render(ys, marker=self.marker_visible, row_weights=weights)
     except (ValueError, cv2.error):  # a frame lost, as a camera loses one; the loop goes on
