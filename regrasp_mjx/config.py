@@ -123,7 +123,8 @@ class EnvConfig:
   wrist_limit_rad: float = 0.88
   """The wrist target is clipped to +-wrist_limit_rad (the paper's simulation limit)."""
   goal_min_mm: float = 30.0
-  """Goals are drawn uniformly from [-goal_max, -goal_min] U [goal_min, goal_max] mm."""
+  """Goals are drawn uniformly from [-goal_max, -goal_min] U [goal_min, goal_max] mm; goal_min
+  is above grip_radius_mm (a goal within it is gripped at the start, 0 mm)."""
   goal_max_mm: float = 50.0
   """See goal_min_mm."""
   grip_radius_mm: float = 10.0
@@ -155,7 +156,10 @@ class EnvConfig:
   for a policy that tilts until the grip at mu 0.3, on the C twin). False: the terminal state
   keeps its potential, an end bonus of k * W_target * d that telescoping leaves in the return."""
   friction_range: tuple[float, float] | None = None
-  """Uniform range of the object-palm friction coefficient; None: the object's nominal 0.3."""
+  """Uniform range of the object-palm friction coefficient; None: the object's nominal 0.3. Its
+  top, times the static ratio's, is below tan(wrist_limit_rad) (1.21 at 0.88 rad): on the C twin
+  the cuboid tilted to the limit slid at 1.2 and moved under 1 mm in 8 s at 1.25; the hammer, whose
+  weight sags the wrist to 0.85 rad, did not slide at 1.2 (``bench/experiments/env_limits.py``)."""
   mass_range_g: tuple[float, float] | None = None
   """Uniform range of the object's mass in g (inertia scales with it); None: nominal mass."""
   static_friction_ratio_range: tuple[float, float] | None = None
@@ -228,6 +232,11 @@ class EnvConfig:
       )
     if not 0 < self.wrist_limit_rad <= 0.88:
       raise ValueError(f"wrist_limit_rad must be in (0, 0.88], got {self.wrist_limit_rad}")
+    if self.goal_min_mm <= self.grip_radius_mm:
+      raise ValueError(
+        f"goal_min_mm {self.goal_min_mm} must be above grip_radius_mm {self.grip_radius_mm}: a "
+        "goal that close is gripped where the object starts (0 mm), with nothing to slide"
+      )
     if self.friction_range is not None:
       lo, hi = self.friction_range
       if not 0 < lo <= hi <= 2:
@@ -242,6 +251,14 @@ class EnvConfig:
         raise ValueError(
           f"static_friction_ratio_range must satisfy 1 <= lo <= hi <= 3, got {lo}, {hi}"
         )
+    static_top = self.friction_bounds[1] * self.static_ratio_bounds[1]
+    if static_top >= math.tan(self.wrist_limit_rad):
+      raise ValueError(
+        f"the highest static friction, {static_top:g} (friction_range x "
+        f"static_friction_ratio_range), must be below tan(wrist_limit_rad "
+        f"{self.wrist_limit_rad:g}) = {math.tan(self.wrist_limit_rad):.3f}: the object cannot "
+        "slide on a palm tilted to the wrist's limit, so those episodes cannot succeed"
+      )
     if self.sim_dt > MAX_SIM_DT:
       raise ValueError(
         f"sim_dt must be <= {MAX_SIM_DT} s, got {self.sim_dt}: MuJoCo's contacts (time constant "

@@ -1,6 +1,8 @@
 """Frame sources: an image folder and a video file read back; bad specs refused clearly."""
 
 import importlib.util
+import re
+import threading
 import time
 
 import cv2
@@ -95,6 +97,41 @@ def test_a_live_camera_survives_failed_grabs_and_reports_a_dead_one(tmp_path, mo
   assert f"{tmp_path}: no frame for 0.2 s (" in str(dead.error), dead.error
 
 
+class _HungCamera(_LiveFolder):
+  """A live camera whose second grab hangs until ``release`` is set; records close()'s thread."""
+
+  def __init__(self, folder):
+    super().__init__(folder)
+    self.release, self.closed_by = threading.Event(), None
+
+  def read(self):
+    if self.reads >= 1:
+      self.release.wait(30.0)
+    return super().read()
+
+  def close(self):
+    self.closed_by = threading.current_thread().name
+    super().close()
+
+
+def test_close_leaves_a_hung_cameras_release_to_its_reader(tmp_path, monkeypatch):
+  # close() had released the device under the read still in progress on the camera thread.
+  cv2.imwrite(str(tmp_path / "0.png"), frames(1)[0])
+  monkeypatch.setattr(run_lib, "CLOSE_WAIT_S", 0.1)
+  hung = _HungCamera(tmp_path)
+  src = ThreadedSource(hung)
+  _wait(lambda: hung.reads >= 1 and src.poll() is not None)
+  src.close()
+  assert hung.closed_by is None  # still inside read
+  hung.release.set()
+  assert _wait(lambda: hung.closed_by is not None, 10.0) < 10.0
+  assert hung.closed_by == "camera"  # the reading thread, once its read returned
+  # A camera whose reader is not stuck is closed by close() itself.
+  quick = _LiveFolder(tmp_path)
+  ThreadedSource(quick).close()
+  assert quick._closed
+
+
 def test_video_file_round_trip(tmp_path):
   path = tmp_path / "clip.avi"
   imgs = frames(6)
@@ -111,6 +148,25 @@ def test_video_file_round_trip(tmp_path):
     assert np.abs(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY).astype(int) - ref).mean() < 6
   ts = [t for _, t in got]
   assert all(b > a for a, b in zip(ts, ts[1:], strict=False))
+  # Opened for the calibration's size: the same file passes, another size is refused at open.
+  with open_source(str(path), size=(64, 48)) as src:
+    assert src.read()[0].shape == (48, 64, 3)
+  want = f"video {path}: 64x48 frames, but the calibration is for 640x480 (calibrate at this"
+  with pytest.raises(SourceError, match=re.escape(want)):
+    open_source(str(path), size=(640, 480))
+
+
+def test_image_folder_is_checked_against_the_calibrations_size(tmp_path):
+  # The estimator takes frames of its calibration's size only; a folder of other frames had
+  # been refused frame by frame, each a missed position.
+  for i, img in enumerate(frames(3)):
+    cv2.imwrite(str(tmp_path / f"{i}.png"), img)
+  with open_source(tmp_path, size=(64, 48)) as src:
+    assert len(list(src)) == 3  # the check reads no frame away
+  with pytest.raises(
+    SourceError, match=r"\(0.png\): 64x48 frames, but the calibration is for 48x64"
+  ):
+    open_source(tmp_path, size=(48, 64))
 
 
 @pytest.mark.parametrize(

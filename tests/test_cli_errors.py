@@ -15,6 +15,7 @@ import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 
+import cv2
 import numpy as np
 import pytest
 
@@ -51,6 +52,8 @@ def files(tmp_path_factory):
     ("marker_id_60", "marker_id", 60),
   ]:
     (d / f"{name}.json").write_text(json.dumps({**marker, field: value}))
+  (d / "frames").mkdir()  # 320x240 frames: the calibration is for 640x480
+  cv2.imwrite(str(d / "frames" / "0.png"), np.zeros((240, 320), np.uint8))
   (d / "run").mkdir()
   (d / "run" / "config.json").write_bytes(pickle.dumps({"algo": "gail"}))
   # Valid policy files the controller cannot run: an observation it does not measure, actions
@@ -182,6 +185,10 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (deploy_with(log=f"{under}.csv"), below),
     (deploy_with(camera=missing), (missing, "no such file")),
     (
+      deploy_with(camera=str(d / "frames")),
+      ("(0.png): 320x240 frames, but the calibration is for 640x480", "frames"),
+    ),
+    (
       deploy_with(policy=str(d / "odd_obs.npz")),
       "odd_obs.npz: the policy observes ['object_height_mm'], which the controller cannot provide",
     ),
@@ -279,6 +286,14 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
       "--static-friction-ratio must be in [1, 3] (static over sliding), got 0.5",
     ),
     (sim + ["--wrist-offset-rad", "1"], "--wrist-offset-rad must be in [-0.2, 0.2], got 1.0"),
+    (sim + ["--reference-marker", "7"], "--reference-marker must be an ArUco id in [0, 49] other"),
+    (sim + ["--reference-marker", "50"], "other than the object's 7, got 50"),
+    # tan(0.88 rad) = 1.21: the object would not slide at the wrist's limit
+    (sim + ["--friction", "1.3"], "--friction 1.3: the highest static friction, 1.3 (friction"),
+    (
+      sim + ["--friction", "0.5", "--static-friction-ratio", "3"],
+      "the highest static friction, 1.5 (friction_range x static_friction_ratio_range), must",
+    ),
     (sim + ["--noise-sigma", "nan"], "--noise-sigma must be a finite number >= 0, got nan"),
     (sim + ["--camera-fps", "inf"], "--camera-fps must be a finite number > 0, got inf"),
     (sim + ["--exposure-ms", "nan"], "--exposure-ms must be a finite number >= 0, got nan"),

@@ -22,6 +22,7 @@ import json
 import math
 import os
 import pathlib
+import re
 import select
 import signal
 import socket
@@ -538,6 +539,38 @@ def test_marker_setup_file_fields_are_checked(tmp_path):
     with pytest.raises(ValueError) as e:
       run.MarkerSetup.load(path)
     assert str(e.value).startswith(f"marker setup {path}: ") and want in str(e.value), e.value
+  # The reference-marker mode: the camera's pose from a marker on the palm, not a fixed one.
+  scene = simrobot.S.HandScene(reference_marker_id=3)
+  ref = run.MarkerSetup.from_scene(scene)
+  assert ref.palm_from_camera is None and ref.reference_marker_id == 3
+  path = ref.save(tmp_path / "reference.json")
+  obj = json.loads(path.read_text())
+  assert "palm_from_camera" not in obj and obj["reference_size_mm"] == scene.reference_size_mm
+  assert run.MarkerSetup.load(path) == ref
+  both = "give exactly one of palm_from_camera (a fixed camera) and reference_marker_id"
+  pose = obj["reference_T_palm_marker"]
+  for changes, want in [
+    ({"palm_from_camera": good.palm_from_camera}, both),
+    (
+      {"reference_marker_id": None, "reference_size_mm": None, "reference_T_palm_marker": None},
+      both,
+    ),
+    ({"reference_size_mm": None}, "reference_size_mm must be a finite number > 0 (mm), got None"),
+    ({"reference_marker_id": -1}, "reference_marker_id must be an integer >= 0, got -1"),
+    ({"reference_T_palm_marker": pose[:3]}, "reference_T_palm_marker must be 4 rows of 4 finite"),
+  ]:
+    broken = {k: v for k, v in {**obj, **changes}.items() if v is not None}
+    path.write_text(json.dumps(broken))
+    with pytest.raises(ValueError) as e:
+      run.MarkerSetup.load(path)
+    assert str(e.value).startswith(f"marker setup {path}: ") and want in str(e.value), e.value
+  # what only the estimator knows: the dictionary's ids, the reference's own id
+  for changes, want in [
+    ({"reference_marker_id": 50}, "reference_marker_id must be in [0, 49] (the ArUco dictionary"),
+    ({"reference_marker_id": 7}, "the reference marker needs an id of its own"),
+  ]:
+    with pytest.raises(ValueError, match=re.escape(want)):
+      dataclasses.replace(ref, **changes).estimator(simrobot.S.realsense_like_camera())
 
 
 def test_log_columns_are_the_documented_ones():
@@ -663,6 +696,25 @@ def test_clean_loop_grips_at_the_goal(gentle_tilt, model, lead, exposure_s, read
   assert_only_valid_messages(tap.sent)
   assert_fresh_or_holding(rows, cfg)
   assert robot.counts["comm_timeouts"] == 0
+
+
+def test_a_reference_marker_locates_the_camera(gentle_tilt, tmp_path):
+  # The scene has a marker fixed on the palm, and the controller's setup (what simrobot
+  # --reference-marker 3 --write-setup writes) finds the camera's pose from it in every frame.
+  cfg = run.ControllerConfig(**{**FAST, "grip_lead_s": 0.15, "grip_model": "accel"})
+  scene = simrobot.S.HandScene(reference_marker_id=3)
+  with serving(scene=scene) as robot:
+    _, marker = simrobot.write_setup(tmp_path, robot)
+    setup = run.MarkerSetup.load(marker)
+    assert setup.palm_from_camera is None and setup.reference_marker_id == 3
+    with controller(robot, gentle_tilt, cfg) as (ctrl, tap, rows):
+      s = ctrl.run_trial(40.0, seed=1, trial=0)
+      robot.stop()
+  truth = robot.trials[-1]
+  assert s.outcome == "done" and s.gripped and truth.gripped, s.line()
+  assert abs(s.final_error_mm - truth.final_error_mm) < 1.5, (s.line(), truth)
+  assert s.detected >= 0.9 * s.frames > 0, s.line()
+  assert_only_valid_messages(tap.sent)
 
 
 def test_a_late_grip_lengthens_the_next_trials_lead(gentle_tilt):

@@ -166,11 +166,27 @@ def test_continuous_mapping():
 
 def test_brax_state_interface(cuboid_env):
   env = cuboid_env
-  state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+  reset = jax.jit(env.reset)
+  state = reset(jax.random.PRNGKey(0))
   assert state.obs.shape == (4,) and env.observation_size == 4 and env.action_size == 3
-  state2 = jax.jit(env.step)(state, jnp.int32(1))
+  # step_autoreset (one program for env.step and the restart): a running episode goes on.
+  step = jax.jit(env.step_autoreset)
+  nxt, state2 = step(state, jnp.int32(1), jax.random.PRNGKey(5))
   assert set(state2.metrics) >= {"success", "dropped", "reward/distance", "reward/drop"}
   assert float(state2.pipeline_state.wrist_target) == pytest.approx(0.01)
+  assert float(state2.done) == 0 and float(nxt.pipeline_state.wrist_target) == pytest.approx(0.01)
+  # The episode's last step: the stepped state keeps the finished episode (truncated, its goal),
+  # the next one is reset(key)'s, its info too (it had kept the old goal and the truncation).
+  last = state.replace(pipeline_state=state.pipeline_state.replace(step=jnp.int32(149)))
+  nxt, stepped = step(last, jnp.int32(1), jax.random.PRNGKey(5))
+  fresh = reset(jax.random.PRNGKey(5))
+  assert float(stepped.done) == 1 and float(stepped.info["truncation"]) == 1
+  assert float(stepped.info["goal_mm"]) == float(state.info["goal_mm"])
+  assert float(fresh.info["goal_mm"]) != float(state.info["goal_mm"])
+  for k in ("truncation", "goal_mm"):
+    assert float(nxt.info[k]) == float(fresh.info[k]), k
+  np.testing.assert_array_equal(np.array(nxt.obs), np.array(fresh.obs))
+  assert int(nxt.pipeline_state.step) == 0 and float(nxt.pipeline_state.wrist_target) == 0
   with pytest.raises(ValueError, match="unknown EnvConfig fields"):
     EnvConfig.from_dict({**dataclasses.asdict(EnvConfig()), "bogus": 1})
 

@@ -161,6 +161,16 @@ def test_finger_ramp():
     # 20 ms steps made MuJoCo's contacts unstable (the object thrown 17 cm off the palm).
     ({"sim_dt": 0.02}, r"sim_dt must be <= 0.01 s, got 0.02"),
     ({"solver_iterations": 0}, "solver_iterations must be >= 1, got 0"),
+    # A goal within the grip radius of the start is gripped at once; nothing slides.
+    ({"goal_min_mm": 10.0}, r"goal_min_mm 10.0 must be above grip_radius_mm 10.0: a goal"),
+    ({"goal_min_mm": 0.0, "goal_max_mm": 0.0}, "goal_min_mm 0.0 must be above grip_radius_mm"),
+    # Above tan(wrist limit) the object never slides (bench/experiments/env_limits.py).
+    ({"friction_range": (0.1, 1.25)}, r"highest static friction, 1.25 .* = 1.210: the object"),
+    (
+      {"friction_range": (0.3, 0.5), "static_friction_ratio_range": (1.0, 2.5)},
+      r"highest static friction, 1.25 \(friction_range x static_friction_ratio_range\)",
+    ),
+    ({"wrist_limit_rad": 0.25}, r"highest static friction, 0.3 .* tan\(wrist_limit_rad 0.25\)"),
     ({"ls_iterations": 0}, "ls_iterations must be >= 1, got 0"),
     ({"episode_steps": 150.5}, "episode_steps must be an integer, got 150.5"),
     ({"obs_delay_steps": 1.5}, "obs_delay_steps must be an integer, got 1.5"),
@@ -173,6 +183,12 @@ def test_finger_ramp():
 def test_config_rejects_bad_values(kwargs, msg):
   with pytest.raises(ValueError, match=msg):
     EnvConfig(**kwargs)
+
+
+def test_config_limits_accept_their_edges():
+  # Just inside the friction-angle and grip-radius limits is a valid task.
+  EnvConfig(friction_range=(0.1, 1.2), goal_min_mm=10.5)
+  EnvConfig(friction_range=(0.3, 0.4), static_friction_ratio_range=(1.0, 3.0))
 
 
 @pytest.mark.parametrize(

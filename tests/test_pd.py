@@ -23,6 +23,40 @@ def test_pd_law_hand_computed():
   assert out.command_rad == pytest.approx(0.076) and out.velocity_rad_s == pytest.approx(1.8)
 
 
+def test_derivative_uses_the_samples_times():
+  # Feedback at half the tick rate (each angle seen on two ticks, 0.04 s apart, the wrist moving
+  # at 1 rad/s): with its times the rate is 1 rad/s on every tick; over the tick's dt it read
+  # 0 on one tick and 2 rad/s on the next.
+  kw = dict(kp=0.0, kd=0.01, dt=0.02, max_rate_rad_s=10.0)
+  timed, untimed = pd.PDController(**kw), pd.PDController(**kw)
+  samples = [(0.0, 0.0), (0.0, 0.0), (0.04, 0.04), (0.04, 0.04), (0.08, 0.08), (0.08, 0.08)]
+  got_t = [timed.step(0.0, y, t_angle=t).velocity_rad_s for t, y in samples]
+  got_u = [untimed.step(0.0, y).velocity_rad_s for _, y in samples]
+  # v = step / dt with step = -kd * rate: -0.5 * rate
+  assert got_t == pytest.approx([0.0, 0.0, -0.5, -0.5, -0.5, -0.5])
+  assert got_u == pytest.approx([0.0, 0.0, -1.0, 0.0, -1.0, 0.0])
+  # an older sample is not a new one; pause() forgets the rate; the rate is bounded
+  assert timed.step(0.0, 0.0, t_angle=0.01).velocity_rad_s == pytest.approx(-0.5)
+  timed.pause()
+  assert timed.step(0.04, 0.04, t_angle=0.1).velocity_rad_s == 0.0
+  # 0.5 rad in 5e-324 s is an infinite rate, which times kd = 0 was NaN: it is bounded first
+  fresh = pd.PDController(kp=0.1, dt=0.02, max_rate_rad_s=10.0)
+  fresh.step(0.0, 0.0, t_angle=0.0)
+  assert fresh.step(0.5, 0.5, t_angle=5e-324).command_rad == pytest.approx(0.2)
+  with pytest.raises(ValueError, match="t_angle=nan must be finite or None"):
+    timed.step(0.0, 0.0, t_angle=math.nan)
+
+
+def test_safety_filter_passes_the_feedback_times():
+  c = pd.PDController(kp=0.0, kd=0.01, dt=0.02, max_rate_rad_s=10.0)
+  f = pd.SafetyFilter(c, pd.Watchdog(hold_s=0.1, stop_s=0.5))
+  for i, (t_fb, y) in enumerate([(0.0, 0.0), (0.0, 0.0), (0.04, 0.04), (0.04, 0.04)]):
+    out = f.step(
+      i * 0.02, target_rad=0.0, grip=0.0, angle_rad=y, t_feedback=t_fb, t_marker=i * 0.02
+    )
+  assert out.mode is pd.Mode.RUN and out.velocity_rad_s == pytest.approx(-0.5)
+
+
 def test_pd_rate_and_position_limits():
   c = pd.PDController(kp=0.1, dt=0.01, max_rate_rad_s=1.0)  # max step 0.01 rad
   # e = 0.8: P = 0.08, clipped to the 0.01 rad step -> u = 0.01, v = 1.0 rad/s

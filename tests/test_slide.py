@@ -223,6 +223,11 @@ def test_fit_log_reads_a_controllers_log_and_prints_the_friction(tmp_path, capsy
   # The noise, from the one trial's residuals (16 degrees of freedom): 0.05 mm, give or take.
   noise = slide.pooled_noise_mm(fits)
   assert fits[0]["detections"] == 18 and 0.03 < noise < 0.08
+  assert noise == pytest.approx(math.sqrt(fits[0]["sse_mm2"] / 16))
+  # With the static ratio fitted too, three parameters: 15 degrees of freedom.
+  three = slide.fit_log(path, ratio_max=1.5)
+  assert [f["parameters"] for f in three] == [3, 3] and [f["parameters"] for f in fits] == [2, 2]
+  assert slide.pooled_noise_mm(three) == pytest.approx(math.sqrt(three[0]["sse_mm2"] / 15))
   assert f"--slide-noise-mm {noise:.3f}\n" in out
   assert slide.main([str(path), "--noise-mm", "0.01"]) == 0
   assert "above the --noise-mm 0.01 assumed" in capsys.readouterr().out

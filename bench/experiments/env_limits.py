@@ -5,7 +5,9 @@ past the checks, built by setting the frozen fields after a valid construction.
   steps, at 4, 10 and 20 ms physics steps (EnvConfig's limit: 10 ms);
 - ``solver_iterations`` 0 against 10: the object's height after 0.5 s held level;
 - the wrist dof's ``dof_invweight0`` that ``mdp.randomize`` leaves, against ``mj_setConst``'s,
-  for the cuboid at 2 kg.
+  for the cuboid at 2 kg;
+- friction about tan(wrist_limit_rad) = 1.21: each object tilted by action 1 to the limit and
+  held there, 400 control steps (8 s) or until the grip (EnvConfig refuses friction from 1.21).
 
   python bench/experiments/env_limits.py
 """
@@ -67,6 +69,21 @@ def main() -> None:
     f"wrist dof_invweight0 at 2 kg: randomize {ours.dof_invweight0[ids.wrist_dof]:.1f}, "
     f"mj_setConst {ref.dof_invweight0[ids.wrist_dof]:.1f}"
   )
+  for obj in ("cuboid", "cylinder", "hammer"):
+    for mu in (1.15, 1.2, 1.25):
+      sim = RegraspSim(unchecked(object=obj, friction_range=(mu, mu)))
+      sim.reset(goal_mm=-45.0, friction=mu)
+      moved, steps = 0.0, 0
+      while steps < 400:
+        r = sim.step(1)
+        steps += 1
+        moved = max(moved, abs(sim.object_mm))
+        if r.done:
+          break
+      print(
+        f"{obj} friction {mu}: max |O_p| {moved:.2f} mm in {steps} steps, gripped {r.success}, "
+        f"wrist {sim.wrist_rad:.3f} rad"
+      )
 
 
 if __name__ == "__main__":

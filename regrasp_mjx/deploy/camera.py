@@ -10,7 +10,11 @@
 - a file: a video read with ``cv2.VideoCapture``.
 
 Every source returns ``(frame, timestamp_s)`` from ``read()``, with ``frame`` a BGR (or, for
-greyscale images, HxW) ``uint8`` array and ``None`` once the source is exhausted. Timestamps
+greyscale images, HxW) ``uint8`` array and ``None`` once the source is exhausted. With
+``size=(width, height)`` (the calibration's image size: the marker estimator takes frames of that
+size only) a source checks its frames' size when it opens: a RealSense stream and an OpenCV
+camera are asked for that size, a video file and an image folder (its first image) are checked,
+and a mismatch raises SourceError then, not on every frame. Timestamps
 are seconds: the frame index over ``fps`` for folders, the container's position for videos,
 and ``time.monotonic()`` at capture for live cameras (RealSense: its own clock, converted to s).
 """
@@ -66,7 +70,9 @@ class FrameSource(abc.ABC):
 class ImageFolderSource(FrameSource):
   """The image files of a directory, in sorted name order, at a nominal ``fps``."""
 
-  def __init__(self, folder: str | os.PathLike, fps: float = 30.0):
+  def __init__(
+    self, folder: str | os.PathLike, fps: float = 30.0, size: tuple[int, int] | None = None
+  ):
     self.folder = pathlib.Path(folder)
     if not self.folder.is_dir():
       raise SourceError(f"image folder {self.folder}: not a directory")
@@ -79,6 +85,11 @@ class ImageFolderSource(FrameSource):
     self.name = str(self.folder)
     self._i = 0
     self._closed = False
+    if size is not None:
+      first = cv2.imread(str(self.files[0]), cv2.IMREAD_UNCHANGED)
+      if first is None:
+        raise SourceError(f"image {self.files[0]}: unreadable (not an image format OpenCV reads)")
+      _check_size(f"image folder {self.folder} ({self.files[0].name})", first.shape, size)
 
   def read(self) -> tuple[np.ndarray | None, float]:
     if self._closed:
@@ -104,7 +115,7 @@ class ImageFolderSource(FrameSource):
 class VideoCaptureSource(FrameSource):
   """A video file or a camera index through ``cv2.VideoCapture``."""
 
-  def __init__(self, target: str | int, *, live: bool):
+  def __init__(self, target: str | int, *, live: bool, size: tuple[int, int] | None = None):
     self.live = live
     self.name = f"camera {target}" if live else f"video {target}"
     self._cap = cv2.VideoCapture(target)
@@ -112,6 +123,16 @@ class VideoCaptureSource(FrameSource):
       self._cap.release()
       what = "could not be opened (no such device, or in use)" if live else "could not be opened"
       raise SourceError(f"{self.name}: {what}")
+    if size is not None:
+      if live:  # a request; the driver picks its nearest mode, read back below
+        self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, size[0])
+        self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, size[1])
+      got = (self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT), self._cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+      try:
+        _check_size(self.name, tuple(int(v) for v in got), size)
+      except SourceError:
+        self.close()
+        raise
 
   def read(self) -> tuple[np.ndarray | None, float]:
     if self._cap is None:
@@ -159,7 +180,9 @@ class RealSenseSource(FrameSource):
     try:
       self._pipe.start(cfg)
     except RuntimeError as e:
-      raise SourceError(f"{self.name}: could not start the colour stream ({e})") from e
+      raise SourceError(
+        f"{self.name}: could not start a {width}x{height} colour stream at {fps} fps ({e})"
+      ) from e
 
   def read(self) -> tuple[np.ndarray | None, float]:
     if self._pipe is None:
@@ -182,10 +205,13 @@ class RealSenseSource(FrameSource):
         self._pipe = None
 
 
-def open_source(spec: str | int | os.PathLike, **kwargs) -> FrameSource:
+def open_source(
+  spec: str | int | os.PathLike, *, size: tuple[int, int] | None = None, **kwargs
+) -> FrameSource:
   """Opens the frame source ``spec`` names (see the module docstring); raises SourceError.
 
-  ``kwargs`` go to the source: ``fps`` for folders; ``width``, ``height``, ``fps``,
+  ``size`` is the frames' ``(width, height)`` every source is opened for and checked against
+  (the module docstring). ``kwargs`` go to the source: ``fps`` for folders; ``fps``,
   ``timeout_ms`` for RealSense.
   """
   if isinstance(spec, bool):
@@ -194,7 +220,7 @@ def open_source(spec: str | int | os.PathLike, **kwargs) -> FrameSource:
     if spec < 0:
       raise SourceError(f"camera index {spec}: must be >= 0")
     _no_options(f"camera {spec}", kwargs)
-    return VideoCaptureSource(spec, live=True)
+    return VideoCaptureSource(spec, live=True, size=size)
   if not isinstance(spec, str | os.PathLike):
     raise SourceError(f"frame source {spec!r}: expected a path, a camera index or 'realsense'")
   text = os.fspath(spec)
@@ -204,20 +230,32 @@ def open_source(spec: str | int | os.PathLike, **kwargs) -> FrameSource:
     serial = text.partition(":")[2] or None
     if text.endswith(":"):
       raise SourceError(f"frame source {text!r}: give a serial after 'realsense:' or none")
+    if size is not None:
+      kwargs = {**kwargs, "width": size[0], "height": size[1]}
     return RealSenseSource(serial, **kwargs)
   if text.isdigit():
     _no_options(f"camera {text}", kwargs)
-    return VideoCaptureSource(int(text), live=True)
+    return VideoCaptureSource(int(text), live=True, size=size)
   path = pathlib.Path(text)
   if path.is_dir():
-    return ImageFolderSource(path, **kwargs)
+    return ImageFolderSource(path, size=size, **kwargs)
   if path.is_file():
     _no_options(f"video {path}", kwargs)
-    return VideoCaptureSource(str(path), live=False)
+    return VideoCaptureSource(str(path), live=False, size=size)
   raise SourceError(
     f"frame source {text!r}: no such file or directory (expected a folder of images, a video "
     "file, a camera index, 'realsense' or 'realsense:SERIAL')"
   )
+
+
+def _check_size(name: str, shape: tuple[int, ...], size: tuple[int, int]) -> None:
+  """Raises SourceError unless frames of ``shape`` (H, W, ...) are ``size`` (W, H)."""
+  h, w = shape[:2]
+  if (w, h) != tuple(size):
+    raise SourceError(
+      f"{name}: {w}x{h} frames, but the calibration is for {size[0]}x{size[1]} "
+      "(calibrate at this size, or set the camera to the calibration's)"
+    )
 
 
 def _no_options(name: str, kwargs: dict) -> None:

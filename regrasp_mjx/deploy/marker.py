@@ -50,6 +50,8 @@ import numpy as np
 from regrasp_mjx.deploy.calibrate import CameraCalibration
 
 ARUCO_DICT = cv2.aruco.DICT_4X4_50
+ARUCO_IDS = cv2.aruco.getPredefinedDictionary(ARUCO_DICT).bytesList.shape[0]
+"""Ids in ARUCO_DICT (50): 0 .. ARUCO_IDS - 1."""
 _IDENTITY = np.eye(3)
 _NO_DIST = np.zeros(5)
 
@@ -198,7 +200,8 @@ class MarkerEstimator:
     d = cv2.aruco.getPredefinedDictionary(dictionary)
     n_ids = d.bytesList.shape[0]
     for what, mid in (("marker_id", marker_id), ("reference_marker_id", reference_marker_id)):
-      if kind == "aruco" and mid is not None and not 0 <= mid < n_ids:
+      aruco = kind == "aruco" or what == "reference_marker_id"  # a reference is ArUco
+      if aruco and mid is not None and not 0 <= mid < n_ids:
         raise ValueError(
           f"{what} must be in [0, {n_ids - 1}] (the ArUco dictionary's ids), got {mid}"
         )

@@ -30,12 +30,12 @@ class PDOutput(NamedTuple):
 class PDController:
   """Discrete PID on the wrist angle, producing a position command every ``dt`` seconds.
 
-  With target ``r`` (first clipped to ±limit), measured angle ``y``, ``y_prev`` the angle of the
-  previous step and ``I`` the integral term (rad, 0 at first)::
+  With target ``r`` (first clipped to ±limit), measured angle ``y``, ``y'`` its rate and ``I``
+  the integral term (rad, 0 at first)::
 
     e    = r - y
     I    = clip(I + ki * e * dt, -i_limit_rad, +i_limit_rad)
-    step = kp * e + I - kd * (y - y_prev) / dt    # derivative on measurement; 0 on the first step
+    step = kp * e + I - kd * y'                   # derivative on measurement; 0 on the first step
     step = clip(step, -max_rate_rad_s * dt, +max_rate_rad_s * dt)
     u    = clip(y + step, -limit_rad, +limit_rad)
     u    = clip(u, u_prev - max_rate_rad_s * dt, u_prev + max_rate_rad_s * dt)  # after the first
@@ -46,9 +46,13 @@ class PDController:
   sent 0.56 rad, a 23 rad/s jump); the command moves at most ``max_rate_rad_s`` whatever the
   feedback does. With a servo that sags ``delta`` under its load, the law holds the wrist only
   while ``delta <= max_rate_rad_s * dt`` (0.04 rad at the controller's defaults; the simulated
-  robot's is 0.015-0.02 rad): a larger sag needs a larger rate limit. The derivative takes the
-  angle's change over one ``dt``: feedback that arrives slower than the ticks repeats an angle
-  (a 0, then a doubled difference), so use ``kd`` only with feedback at least at the tick rate.
+  robot's is 0.015-0.02 rad): a larger sag needs a larger rate limit.
+
+  The rate ``y'``: given each angle's measurement time (``step(..., t_angle=)``, as
+  ``SafetyFilter`` does), ``(y - y_prev) / (t - t_prev)`` between the two newest samples, and the
+  same estimate again on a tick whose sample is not new (feedback slower than the ticks, or one
+  lost); without times, ``(y - y_prev) / dt``, each call a new sample (with feedback at half the
+  tick rate that read 0 on one tick and twice the rate on the next).
 
   The derivative acts on the measurement, not the error (``d e/dt = d r/dt - d y/dt`` with the
   target term dropped), because the policy's target moves in steps and an error derivative would
@@ -62,7 +66,7 @@ class PDController:
   is not integrated further while the step is saturated at the rate limit or the command at the
   position limit in the direction ``e`` pushes (conditional integration), so a long ramp or a
   blocked wrist cannot wind it up. ``reset()`` forgets ``y_prev`` and ``I``; ``pause()`` forgets
-  ``y_prev`` only (``SafetyFilter`` calls it on HOLD, so resuming neither kicks nor loses the
+  ``y_prev`` (and the rate) only (``SafetyFilter`` calls it on HOLD, so resuming neither kicks nor loses the
   load the integral carries). Inputs must be finite and the angle plausible,
   |y| <= ``protocol.WRIST_MEASURED_LIMIT_RAD`` (ValueError otherwise); ``SafetyFilter``
   guarantees that.
@@ -90,34 +94,54 @@ class PDController:
     self.kp, self.kd, self.ki, self.i_limit_rad, self.dt = kp, kd, ki, i_limit_rad, dt
     self.max_rate_rad_s, self.limit_rad = max_rate_rad_s, limit_rad
     self._prev_angle: float | None = None
+    self._prev_t: float | None = None
+    self._rate = 0.0
     self._prev_command: float | None = None
     self.integral_rad = 0.0
     """The integral term ``I`` (rad), within ±i_limit_rad."""
 
   def reset(self) -> None:
-    self._prev_angle = None
+    self.pause()
     self._prev_command = None
     self.integral_rad = 0.0
 
   def pause(self) -> None:
     """Forgets the previous angle (no derivative kick on the next step); keeps the integral."""
-    self._prev_angle = None
+    self._prev_angle, self._prev_t, self._rate = None, None, 0.0
 
-  def step(self, target_rad: float, angle_rad: float) -> PDOutput:
+  def _angle_rate(self, angle_rad: float, t_angle: float | None) -> float:
+    """y' (see the class): 0 on the first sample; a sample no newer than the last keeps the
+    estimate and is not stored. Bounded by the protocol's velocity limit (two samples a
+    microsecond apart would make it anything)."""
+    if t_angle is None:
+      if self._prev_angle is not None:
+        self._rate = (angle_rad - self._prev_angle) / self.dt
+      self._prev_angle = angle_rad
+    elif self._prev_t is None or t_angle > self._prev_t:
+      if self._prev_t is not None:
+        rate = (angle_rad - self._prev_angle) / (t_angle - self._prev_t)
+        lim = protocol.WRIST_VELOCITY_LIMIT_RAD_S
+        self._rate = min(max(rate, -lim), lim)  # inf too; no NaN: both samples are finite
+      self._prev_angle, self._prev_t = angle_rad, t_angle
+    return self._rate
+
+  def step(self, target_rad: float, angle_rad: float, t_angle: float | None = None) -> PDOutput:
+    """One tick toward ``target_rad`` from ``angle_rad``, measured at ``t_angle`` (s, any clock;
+    None: a new sample each call, ``dt`` apart)."""
     if not (math.isfinite(target_rad) and _plausible(angle_rad)):
       raise ValueError(
         f"PD inputs must be finite with |angle_rad| <= {protocol.WRIST_MEASURED_LIMIT_RAD}:"
         f" target_rad={target_rad}, angle_rad={angle_rad}"
       )
+    if t_angle is not None and not math.isfinite(t_angle):
+      raise ValueError(f"t_angle={t_angle} must be finite or None")
     target = min(max(target_rad, -self.limit_rad), self.limit_rad)
     error = target - angle_rad
     integral = self.integral_rad
     if self.ki > 0:
       lim = self.i_limit_rad
       integral = min(max(integral + self.ki * error * self.dt, -lim), lim)
-    step = self.kp * error + integral
-    if self._prev_angle is not None:
-      step -= self.kd * (angle_rad - self._prev_angle) / self.dt
+    step = self.kp * error + integral - self.kd * self._angle_rate(angle_rad, t_angle)
     max_step = self.max_rate_rad_s * self.dt
     saturated = abs(step) > max_step
     step = min(max(step, -max_step), max_step)
@@ -130,7 +154,7 @@ class PDController:
     # error pushes further into the saturation (then it would only wind up).
     if not (saturated and error * step > 0):
       self.integral_rad = integral
-    self._prev_angle, self._prev_command = angle_rad, command
+    self._prev_command = command
     return PDOutput(command, (command - angle_rad) / self.dt)
 
 
@@ -333,7 +357,7 @@ class SafetyFilter:
     self._counts[f"tick:{mode.value}"] += 1
 
     if mode is Mode.RUN:
-      out = self.pd.step(target_rad, angle_rad)
+      out = self.pd.step(target_rad, angle_rad, t_feedback)
       self._safe_target, self._grip = out.command_rad, float(grip)
       return SafeCommand(mode, out.command_rad, out.velocity_rad_s, self._grip)
     self.pd.pause()

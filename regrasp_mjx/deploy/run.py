@@ -277,6 +277,8 @@ LIVE_GIVE_UP_S = 2.0
 """How long a live camera may give no frame (each failed grab retried) before its reader stops
 with an error: a one-off failed grab, common on USB cameras, had ended the camera for the rest
 of the run, every later trial stopping on the lost marker with nothing said."""
+CLOSE_WAIT_S = 2.0
+"""How long ``ThreadedSource.close`` waits for its reading thread's current read."""
 
 
 class ThreadedSource:
@@ -309,10 +311,21 @@ class ThreadedSource:
     """What ended the reading thread early (a camera that gave no frame for LIVE_GIVE_UP_S)."""
     self.failed_reads = 0
     """A live camera's grabs that gave no frame (each retried)."""
+    self._ended = False  # the thread is done with the source (under _lock)
+    self._close_on_end = False  # close() left the source to the thread (under _lock)
     self._thread = threading.Thread(target=self._run, name="camera", daemon=True)
     self._thread.start()
 
   def _run(self) -> None:
+    try:
+      self._read_frames()
+    finally:
+      with self._lock:
+        self._ended, close = True, self._close_on_end
+      if close:
+        self.source.close()
+
+  def _read_frames(self) -> None:
     live, failing_since = self.source.live, None
     try:
       while not self._stop.is_set():
@@ -354,9 +367,16 @@ class ThreadedSource:
     return frame
 
   def close(self) -> None:
+    """Stops the thread and closes the source; a read still hung after ``CLOSE_WAIT_S`` keeps
+    it, and the thread closes it when that read returns (a device released under a read in
+    progress, OpenCV's or the RealSense SDK's, is not safe)."""
     self._stop.set()
-    self._thread.join(timeout=2.0)
-    self.source.close()
+    self._thread.join(timeout=CLOSE_WAIT_S)
+    with self._lock:
+      ended = self._ended
+      self._close_on_end = not ended
+    if ended:
+      self.source.close()
 
 
 def open_camera(
@@ -364,11 +384,15 @@ def open_camera(
   *,
   clock: Callable[[], float] = time.monotonic,
   fps: float | None = None,
+  size: tuple[int, int] | None = None,
   flag: str = "camera",
 ) -> UdpFrameSource | ThreadedSource:
   """``udp:HOST:PORT`` (the simulated robot's stream) or any ``camera.open_source`` spec;
   a bad or unresolvable address raises ValueError naming ``flag``. ``fps`` paces recordings
-  (folders, video files) only: live cameras and the UDP stream deliver at their own rate."""
+  (folders, video files) and sets a RealSense's stream rate; other live cameras and the UDP
+  stream deliver at their own rate. ``size``: the calibration's (width, height), which the
+  source is opened at and checked against (``camera.open_source``; not the UDP stream's, whose
+  frames the estimator checks)."""
   if spec.startswith("udp:"):
     server = address_arg(spec[4:], flag)
     bind = bind_address(server, None, flag)
@@ -376,7 +400,12 @@ def open_camera(
       return UdpFrameSource(server, clock=clock, bind=bind)
     except OSError as e:
       raise ValueError(f"{flag} {spec}: cannot bind {bind[0]} ({os_reason(e)})") from None
-  return ThreadedSource(camera_lib.open_source(spec), clock=clock, fps=fps)
+  options = {}
+  if fps is not None and (spec == "realsense" or spec.startswith("realsense:")):
+    if not float(fps).is_integer():
+      raise ValueError(f"--camera-fps {fps:g}: a RealSense stream takes a whole number of fps")
+    options["fps"] = int(fps)
+  return ThreadedSource(camera_lib.open_source(spec, size=size, **options), clock=clock, fps=fps)
 
 
 def parse_address(text: str) -> link.Address:
@@ -438,46 +467,66 @@ MARKER_FORMAT = "regrasp_mjx.marker_setup"
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class MarkerSetup:
-  """What ``MarkerEstimator`` needs besides the intrinsics (see docs/DEPLOY.md, Frames)."""
+  """What ``MarkerEstimator`` needs besides the intrinsics (see docs/DEPLOY.md, Frames): where
+  the camera is in the palm frame, either fixed (``palm_from_camera``) or found in each frame
+  from a reference marker fixed on the palm (``reference_*``, all three); exactly one of them."""
 
-  palm_from_camera: tuple[tuple[float, ...], ...]
+  palm_from_camera: tuple[tuple[float, ...], ...] | None = None
   """T_palm_cam, 4x4, mm: the camera is fixed to the hand."""
   marker_size_mm: float
   marker_id: int
   kind: str = "aruco"
   marker_offset_mm: tuple[float, float, float] = (0.0, 55.0, 30.0)
   """Marker pattern centre relative to the object's reference point, palm axes."""
+  reference_marker_id: int | None = None
+  """ArUco id of a marker fixed on the palm: the camera's pose is measured from it each frame
+  (no extrinsic calibration; its rotation error is multiplied by its distance to the object's)."""
+  reference_size_mm: float | None = None
+  """The reference marker's pattern side, mm."""
+  reference_T_palm_marker: tuple[tuple[float, ...], ...] | None = None
+  """The reference pattern centre's pose in the palm frame, 4x4, mm."""
 
   def __post_init__(self):
     # A file is hand-edited JSON: a "50" or a null must be named here, not surface as a
     # TypeError deep inside the estimator.
     set_ = functools.partial(object.__setattr__, self)
-    set_("palm_from_camera", _numbers(self.palm_from_camera, "palm_from_camera", (4, 4)))
+    reference = (self.reference_marker_id, self.reference_size_mm, self.reference_T_palm_marker)
+    if (self.palm_from_camera is None) == all(v is None for v in reference):
+      raise ValueError(
+        "give exactly one of palm_from_camera (a fixed camera) and reference_marker_id, "
+        "reference_size_mm, reference_T_palm_marker (a marker on the palm)"
+      )
+    if self.palm_from_camera is not None:
+      set_("palm_from_camera", _numbers(self.palm_from_camera, "palm_from_camera", (4, 4)))
+    else:
+      set_("reference_marker_id", _marker_id(self.reference_marker_id, "reference_marker_id"))
+      set_("reference_size_mm", _size_mm(self.reference_size_mm, "reference_size_mm"))
+      T = _numbers(self.reference_T_palm_marker, "reference_T_palm_marker", (4, 4))
+      set_("reference_T_palm_marker", T)
     set_("marker_offset_mm", _numbers(self.marker_offset_mm, "marker_offset_mm", (3,)))
-    size = self.marker_size_mm
-    if not (_is_number(size) and math.isfinite(size) and size > 0):
-      raise ValueError(f"marker_size_mm must be a finite number > 0 (mm), got {size!r}")
-    set_("marker_size_mm", float(size))
-    mid = self.marker_id
-    whole = isinstance(mid, (int, np.integer)) or (_is_number(mid) and float(mid).is_integer())
-    if not (_is_number(mid) and whole and 0 <= mid < 2**31):  # ints of any size: no float()
-      raise ValueError(f"marker_id must be an integer >= 0, got {mid!r}")
-    set_("marker_id", int(mid))
+    set_("marker_size_mm", _size_mm(self.marker_size_mm, "marker_size_mm"))
+    set_("marker_id", _marker_id(self.marker_id, "marker_id"))
     if self.kind not in ("aruco", "qr"):
       raise ValueError(f"kind must be 'aruco' or 'qr', got {self.kind!r}")
 
   def estimator(self, camera: CameraCalibration) -> MarkerEstimator:
+    fixed = self.palm_from_camera is not None
+    ref_T = self.reference_T_palm_marker
     return MarkerEstimator(
       camera,
       self.marker_size_mm,
       self.marker_id,
       self.kind,
-      palm_from_camera=np.asarray(self.palm_from_camera, float),
+      palm_from_camera=np.asarray(self.palm_from_camera, float) if fixed else None,
+      reference_marker_id=self.reference_marker_id,
+      reference_size_mm=self.reference_size_mm,
+      reference_T_palm_marker=None if fixed else np.asarray(ref_T, float),
       marker_offset_mm=self.marker_offset_mm,
     )
 
   def to_json(self) -> dict:
-    return {"format": MARKER_FORMAT, "format_version": 1, **dataclasses.asdict(self)}
+    fields = {k: v for k, v in dataclasses.asdict(self).items() if v is not None}  # one mode's
+    return {"format": MARKER_FORMAT, "format_version": 1, **fields}
 
   def save(self, path: str | os.PathLike) -> pathlib.Path:
     from regrasp_mjx.io import atomic_write_json
@@ -508,14 +557,36 @@ class MarkerSetup:
 
   @classmethod
   def from_scene(cls, scene: Any) -> MarkerSetup:
-    """The geometry of a ``synthetic.HandScene`` (what the simulated robot renders)."""
-    return cls(
-      palm_from_camera=tuple(tuple(float(x) for x in row) for row in scene.T_palm_cam()),
+    """The geometry of a ``synthetic.HandScene`` (what the simulated robot renders): with its
+    reference marker when it has one, else its camera's pose."""
+    rows = lambda T: tuple(tuple(float(x) for x in row) for row in np.asarray(T))  # noqa: E731
+    common = dict(
       marker_size_mm=float(scene.marker_size_mm),
       marker_id=int(scene.marker_id),
       kind=scene.marker_kind,
       marker_offset_mm=tuple(float(x) for x in scene.marker_offset_mm),
     )
+    if scene.reference_marker_id is None:
+      return cls(palm_from_camera=rows(scene.T_palm_cam()), **common)
+    return cls(
+      reference_marker_id=int(scene.reference_marker_id),
+      reference_size_mm=float(scene.reference_size_mm),
+      reference_T_palm_marker=rows(scene.reference_T_palm_marker),
+      **common,
+    )
+
+
+def _size_mm(size: Any, name: str) -> float:
+  if not (_is_number(size) and math.isfinite(size) and size > 0):
+    raise ValueError(f"{name} must be a finite number > 0 (mm), got {size!r}")
+  return float(size)
+
+
+def _marker_id(mid: Any, name: str) -> int:
+  whole = isinstance(mid, (int, np.integer)) or (_is_number(mid) and float(mid).is_integer())
+  if not (_is_number(mid) and whole and 0 <= mid < 2**31):  # ints of any size: no float()
+    raise ValueError(f"{name} must be an integer >= 0, got {mid!r}")
+  return int(mid)
 
 
 def _is_number(x: Any) -> bool:
@@ -1715,8 +1786,8 @@ def build_parser() -> argparse.ArgumentParser:
     "--camera-fps",
     type=float,
     default=30.0,
-    help="frames a second read from a folder or video file --camera (live cameras and udp: "
-    "streams deliver at their own rate)",
+    help="frames a second read from a folder or video file --camera, and a realsense camera's "
+    "stream rate (other live cameras and udp: streams deliver at their own rate)",
   )
   p.add_argument(
     "--reset-after-stop",
@@ -1798,7 +1869,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:  # EADDRNOTAVAIL (not this host's address), EADDRINUSE (a taken port)
       where = f"--bind {args.bind}" if args.bind else f"--robot {args.robot} (from {bind[0]})"
       raise ValueError(f"{where}: cannot bind ({os_reason(e)})") from None
-    cam = open_camera(args.camera, clock=clock, fps=args.camera_fps, flag="--camera")
+    cam = open_camera(
+      args.camera, clock=clock, fps=args.camera_fps, size=calib.image_size, flag="--camera"
+    )
     opened.callback(cam.close)
     if isinstance(cam, UdpFrameSource) and offset is not None:
       cam.clock_offset_s = offset

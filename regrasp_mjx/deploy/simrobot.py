@@ -70,6 +70,7 @@ from regrasp_mjx.config import EnvConfig
 from regrasp_mjx.deploy import link, protocol, run
 from regrasp_mjx.deploy import synthetic as S
 from regrasp_mjx.deploy.calibrate import CameraCalibration
+from regrasp_mjx.deploy.marker import ARUCO_IDS
 from regrasp_mjx.sim import RegraspSim
 
 
@@ -749,6 +750,12 @@ def _check_flags(args) -> None:
       )
   if not 1 <= args.jpeg_quality <= 100:
     raise ValueError(f"--jpeg-quality must be in [1, 100], got {args.jpeg_quality}")
+  ref, ids = args.reference_marker, S.HandScene.marker_id
+  if ref is not None and not (0 <= ref < ARUCO_IDS and ref != ids):
+    raise ValueError(
+      f"--reference-marker must be an ArUco id in [0, {ARUCO_IDS - 1}] other than the "
+      f"object's {ids}, got {ref}"
+    )
   r = args.static_friction_ratio
   if not (math.isfinite(r) and 1.0 <= r <= 3.0):
     raise ValueError(f"--static-friction-ratio must be in [1, 3] (static over sliding), got {r}")
@@ -810,6 +817,12 @@ def main(argv: Sequence[str] | None = None) -> int:
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--realtime-factor", type=float, default=1.0)
   p.add_argument("--duration-s", type=float, default=None, help="stop after this (clock) time")
+  p.add_argument(
+    "--reference-marker",
+    type=int,
+    help="ArUco id of a marker fixed on the palm beside the rail (default none); "
+    "--write-setup's marker.json then locates the camera by it, not by its fixed pose",
+  )
   p.add_argument("--write-setup", help="write camera.json and marker.json into this folder")
   p.add_argument("--trial-log", help="CSV of each trial's true outcome")
   run.add_impairment_args(p)
@@ -857,6 +870,7 @@ def main(argv: Sequence[str] | None = None) -> int:
           seed=args.seed,
           impairments=imp,
           frame_loss=args.frame_loss,
+          scene=S.HandScene(reference_marker_id=args.reference_marker),
           on_trial=on_trial,
         )
       )

@@ -313,7 +313,8 @@ def fit_log(
   never showed the object moving), ``ratio`` (static over sliding, of
   ``ratio_grid(ratio_max)``), ``sliding`` (the sliding friction), ``breakaway_rad`` (atan of the
   static one), ``lower_bound`` (the least friction they allow), ``rest_mm`` and ``rms_mm`` (the
-  fit's), ``sse_mm2`` (its sum of squared residuals), ``direction`` (1.0: it slid towards +y,
+  fit's), ``sse_mm2`` (its sum of squared residuals), ``parameters`` (how many the fit chose:
+  friction and rest, and the ratio when ``ratio_max`` > 1), ``direction`` (1.0: it slid towards +y,
   -1.0: towards -y; None, like those from ``ratio`` on but ``lower_bound``, when the friction
   is). Raises ``ValueError`` naming the file when it is not
   such a log."""
@@ -359,6 +360,7 @@ def fit_log(
         "rms_mm": math.sqrt(sse / model.n) if sse is not None else None,
         "direction": (1.0 if last > rest else -1.0) if rest is not None else None,
         "sse_mm2": sse,
+        "parameters": 3 if model.ratios.size > 1 else 2,
       }
     )
   return out
@@ -376,10 +378,10 @@ def level_offset(mu_pos: float, mu_neg: float) -> tuple[float, float]:
 
 def pooled_noise_mm(fits: Sequence[dict]) -> float | None:
   """The detections' noise, one standard deviation, from ``fit_log``'s trials that pinned the
-  friction: their residuals pooled, two parameters (friction, rest) fitted per trial. None
-  when no trial left a degree of freedom."""
+  friction: their residuals pooled, less the parameters each trial's fit chose (friction and
+  rest, and the static ratio when it was fitted). None when no trial left a degree of freedom."""
   sse = sum(f["sse_mm2"] for f in fits if f["friction"] is not None)
-  dof = sum(f["detections"] - 2 for f in fits if f["friction"] is not None)
+  dof = sum(f["detections"] - f["parameters"] for f in fits if f["friction"] is not None)
   return math.sqrt(sse / dof) if dof > 0 else None
 
 
