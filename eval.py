@@ -221,7 +221,7 @@ def render_videos(result, out_dir: pathlib.Path, log=print) -> list[pathlib.Path
 def main(argv=None) -> int:
   wall0 = time.perf_counter()
   args = parse(argv)
-  if args.video > 0:
+  if args.video > 0:  # before build, which imports mujoco: its backend is fixed at import
     err = choose_gl()
     if err:
       print(f"error: {err}", file=sys.stderr)
@@ -267,7 +267,10 @@ def main(argv=None) -> int:
   if args.video > 0:
     try:
       render_videos(result, args.out)
-    except (ImportError, OSError, RuntimeError, AttributeError) as e:
+    except OSError as e:  # a full disk, a video OpenCV wrote short: not the OpenGL backend
+      print(f"error: writing the videos into {args.out}: {e}", file=sys.stderr)
+      return 2
+    except (ImportError, RuntimeError, AttributeError) as e:
       print(f"error: {GL_ERROR} ({type(e).__name__}: {str(e).splitlines()[0]})", file=sys.stderr)
       return 2
   plots = "" if args.no_plots else ", heat maps and trajectory plots"

@@ -216,7 +216,8 @@ class RegraspEnv(Env):
     mx = self.model(task)
     data = task.data.replace(ctrl=ctrl)
     if cfg.fault_nan_rate > 0:  # static: real programs hold no fault-injection ops
-      fault = jax.random.uniform(jax.random.fold_in(task.key, 1)) < cfg.fault_nan_rate
+      # fold_in(key, 1) would be split(key)[1], the observation noise's key below
+      fault = jax.random.uniform(jax.random.fold_in(task.key, 2)) < cfg.fault_nan_rate
       nan = lambda x: jnp.where(fault, jnp.nan, x)  # noqa: E731
       data = data.replace(qpos=nan(data.qpos), qvel=nan(data.qvel))
     sticking = task.sticking

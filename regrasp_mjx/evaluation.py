@@ -385,12 +385,17 @@ def load_policies(specs: Sequence[str], include_expert: bool = True) -> list[Pol
   policies = [load_policy(s) for s in specs]
   if include_expert and not any(p.mode == MODE_EXPERT for p in policies):
     policies.append(expert_policy())
-  seen: dict[str, int] = {}
+  # Unique as file names too (safe_name: "a b" and "a_b" would write one heat map), and "#n"
+  # never taken twice ("x.npz x.npz x#2.npz" had named two policies x#2).
+  taken: set[str] = set()
   out = []
   for p in policies:
-    n = seen.get(p.name, 0)
-    seen[p.name] = n + 1
-    out.append(p if n == 0 else dataclasses.replace(p, name=f"{p.name}#{n + 1}"))
+    name, n = p.name, 1
+    while safe_name(name) in taken:
+      n += 1
+      name = f"{p.name}#{n}"
+    taken.add(safe_name(name))
+    out.append(p if name == p.name else dataclasses.replace(p, name=name))
   return out
 
 
@@ -483,12 +488,16 @@ def stack_policies(policies: Sequence[Policy], obs_dim: int) -> PolicyBatch:
 
 
 def mlp_action(w, b, obs_mean, obs_std, obs_clip, obs: jax.Array) -> jax.Array:
-  """Greedy action of one MLP for observations [..., obs_dim] (the numpy runtime's maths)."""
+  """Greedy action of one MLP for observations [..., obs_dim] (the numpy runtime's maths).
+
+  Full float32 products: a GPU's default precision for them (TF32 on an H100) is what the
+  exported policy does not compute on the robot's CPU."""
+  dot = functools.partial(jnp.matmul, precision=jax.lax.Precision.HIGHEST)
   x = (obs - obs_mean) / obs_std
   x = jnp.where(obs_clip > 0, jnp.clip(x, -obs_clip, obs_clip), x)
   for wi, bi in zip(w[:-1], b[:-1], strict=True):
-    x = jax.nn.relu(x @ wi + bi)
-  return jnp.argmax(x @ w[-1] + b[-1], axis=-1).astype(jnp.int32)
+    x = jax.nn.relu(dot(x, wi) + bi)
+  return jnp.argmax(dot(x, w[-1]) + b[-1], axis=-1).astype(jnp.int32)
 
 
 # ------------------------------------------------------------------------------------- rollout
@@ -595,6 +604,9 @@ def make_rollout(env, paper_steps: int) -> Callable[..., RolloutOutput]:
       bad = m["nonfinite"] > 0
       # A non-finite step reports distance 0; the last finite distance is the honest error.
       dist = jnp.where(bad, jnp.abs(obj - tasks.goal_mm), m["distance_mm"])
+      # Likewise the overshoot (the step's measures the object's 0 against the grip position).
+      last_over = jnp.where(tasks.gripped, jnp.abs(obj - tasks.grip_pos_mm), 0.0)
+      over = jnp.where(bad, last_over, m["overshoot_mm"])
       timeout = (step >= paper_steps) & ~new.gripped
       paper_end = paper_open & (grip_now | dropped | bad | timeout)
       end = active & ((done > 0) | timeout)
@@ -607,7 +619,7 @@ def make_rollout(env, paper_steps: int) -> Callable[..., RolloutOutput]:
         settled_success=w(end, m["success"] > 0, s.settled_success),
         settled_error_mm=w(end, dist, s.settled_error_mm),
         settled_dropped=w(end, dropped, s.settled_dropped),
-        overshoot_mm=w(end, m["overshoot_mm"], s.overshoot_mm),
+        overshoot_mm=w(end, over, s.overshoot_mm),
         nonfinite=w(end, bad, s.nonfinite),
         end_step=w(end, step, s.end_step),
       )
@@ -664,8 +676,13 @@ def _program_key(cfg: EnvConfig, paper_steps: int, args: tuple) -> str:
   leaves, tree = jax.tree.flatten(args)
   shapes = [(np.shape(x), str(np.asarray(x).dtype)) for x in leaves]
   dev = jax.devices()[0]
+  # jax settings read while tracing (a matmul's precision, x64, the PRNG's partitioning)
+  traced = [
+    str(getattr(jax.config, k, None))
+    for k in ("jax_default_matmul_precision", "jax_enable_x64", "jax_threefry_partitionable")
+  ]
   desc = json.dumps(
-    [cfg.to_dict(), paper_steps, str(tree), shapes, dev.platform, dev.device_kind],
+    [cfg.to_dict(), paper_steps, str(tree), shapes, dev.platform, dev.device_kind, traced],
     sort_keys=True,
     default=str,
   )
@@ -960,6 +977,16 @@ class Evaluator:
       raise ValueError(
         f"goals must lie within +-{base.drop_distance_mm} mm (the drop distance), "
         f"got {list(grid.goals_mm)}"
+      )
+    if grid.goals_mm is not None and min(abs(g) for g in grid.goals_mm) <= base.grip_radius_mm:
+      raise ValueError(
+        f"goals must lie beyond +-{base.grip_radius_mm:g} mm (the grip radius: a goal within it "
+        f"is gripped where the object starts, 0 mm), got {list(grid.goals_mm)}"
+      )
+    if max(grid.obs_delay_steps) > base.episode_steps:
+      raise ValueError(
+        f"obs delay values must be at most the episode's {base.episode_steps} steps, got "
+        f"{list(grid.obs_delay_steps)}"
       )
     if grid.goals_mm is not None:
       for obj in grid.objects:
@@ -1344,8 +1371,11 @@ def full_report(result: SweepResult) -> str:
   head = [
     f"criterion: {criterion_text(g, env)} (other criterion: {other})",
     f"{g.trials} trials per cell, "
-    + (f"goals {list(g.goals_mm)} mm" if g.goals_mm else f"random goals (seed {g.seed})")
-    + f", |goal| in [{env.goal_min_mm:g}, {env.goal_max_mm:g}] mm",
+    + (
+      f"goals {list(g.goals_mm)} mm"
+      if g.goals_mm
+      else f"random goals (seed {g.seed}), |goal| in [{env.goal_min_mm:g}, {env.goal_max_mm:g}] mm"
+    ),
   ]
   return "\n".join(head) + "\n\n" + "\n\n".join(format_table(result.records, m) for m in METRICS)
 
@@ -1530,7 +1560,6 @@ def write_outputs(
   out_dir = pathlib.Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
   report = full_report(result)
-  io.atomic_write_bytes(out_dir / "table.txt", (report + "\n").encode())
   meta = {
     "grid": result.grid.to_dict(),
     "env": result.env.to_dict(),
@@ -1542,11 +1571,18 @@ def write_outputs(
     "device": jax.devices()[0].device_kind,
   }
   paths: dict[str, Any] = {
-    "table": out_dir / "table.txt",
     "json": write_json(out_dir / "results.json", result.records, meta),
     "csv": write_csv(out_dir / "results.csv", result.records),
+    "table": io.atomic_write_bytes(out_dir / "table.txt", (report + "\n").encode()),
   }
+  written = []
   if plots:
     paths["heatmaps"] = plot_heatmaps(result, out_dir)
     paths["trajectories"] = plot_trajectories(result, out_dir)
+    written = [*paths["heatmaps"], *paths["trajectories"]]
+  # An earlier sweep's plots in the folder (other policies, or this one --no-plots) would sit
+  # beside results they do not show.
+  for old in [*out_dir.glob("heatmap_*.png"), *out_dir.glob("trajectories_*.png")]:
+    if old not in written:
+      old.unlink(missing_ok=True)
   return paths

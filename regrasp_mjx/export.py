@@ -101,7 +101,10 @@ def main(argv=None) -> int:
     one = jax.tree.map(lambda x: x[s], saved.state)
     record = saved.record  # what run.train's own export records, from the checkpoint
     last_eval = run.last_evals(record.get("rows", []), cfg.seeds)[s]
-    extra = run.policy_metadata(record["epoch"], last_eval, record.get("trained_on"), saved.demos)
+    # The demonstrations the run trained on, as its checkpoint names them: saved.demos hashes the
+    # file as it is now, which a re-recording since would have changed.
+    demos = record.get("demos") or saved.demos
+    extra = run.policy_metadata(record["epoch"], last_eval, record.get("trained_on"), demos)
     extra["checkpoint"] = str(saved.path)
     export_policy(args.out, cfg, one.policy_params, one.normalizer, s, extra)
     print(f"wrote {args.out} from {saved.path}")

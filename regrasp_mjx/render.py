@@ -140,6 +140,12 @@ def _write_frames(frames: Sequence[np.ndarray], path: pathlib.Path, fps: float) 
           writer.write(np.ascontiguousarray(f[..., ::-1]))
       finally:
         writer.release()
+      # OpenCV's write reports nothing (a full disk included): count what the file holds.
+      cap = cv2.VideoCapture(str(path))
+      got = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+      cap.release()
+      if got != len(frames):
+        raise OSError(f"{path.name}: the video holds {got} of its {len(frames)} frames")
       return path
     path = path.with_suffix(".gif")
   from PIL import Image

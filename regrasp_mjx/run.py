@@ -37,6 +37,7 @@ CSV_FIELDS = (
   "eval/success",
   "eval/drop",
   "eval/final_error_mm",
+  "eval/nonfinite",
   "train/nonfinite",
   "disc/d_expert",
   "disc/d_policy",
@@ -575,7 +576,7 @@ def _train(cfg, run_dir, resume, progress, log, held, made) -> RunResult:
         if k in m and not np.isfinite(m[k]).all():
           raise TrainingError(
             f"non-finite {k} at epoch {epoch} (update {int(np.asarray(ts.updates).max())}); "
-            f"the last good checkpoint is kept in {ckpt_dir}"
+            + _kept(ckpt_dir, cfg.checkpoint_every_s)
           )
       done = epoch + 1
       # A stop on max_episodes evaluates too: the result and the export name this policy's.
@@ -623,7 +624,7 @@ def _train(cfg, run_dir, resume, progress, log, held, made) -> RunResult:
         except OSError as e:  # disk full, I/O error: the previous checkpoint is intact
           raise TrainingError(
             f"cannot write checkpoint {e.filename or ckpt_dir}: {e.strerror or e}; "
-            f"the last good checkpoint is kept in {ckpt_dir}"
+            + _kept(ckpt_dir, cfg.checkpoint_every_s)
           ) from e
         last_save = time.perf_counter()
       _write_csv(run_dir / "metrics.csv", rows)
@@ -671,6 +672,14 @@ def _train(cfg, run_dir, resume, progress, log, held, made) -> RunResult:
     overlap_s=overlap_s,
     resumed_train_s=resumed_train_s,
   )
+
+
+def _kept(ckpt_dir: pathlib.Path, every_s: float) -> str:
+  """What a run stopped by an error leaves to resume from (the message had named a checkpoint
+  folder that a run stopped within its first ``checkpoint_every_s`` never made)."""
+  if checkpoint.list_checkpoints(ckpt_dir):
+    return f"the last good checkpoint is kept in {ckpt_dir}"
+  return f"no checkpoint had been saved yet (one every {every_s:g} s: --checkpoint-every-s)"
 
 
 def _write_csv(path: pathlib.Path, rows: list[dict[str, Any]]) -> None:

@@ -321,8 +321,10 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
       perm = jax.random.permutation(k, n)
       mb = jax.tree.map(lambda x: x[perm].reshape((pcfg.num_minibatches, -1, *x.shape[1:])), data)
       # The gaussian head's entropy samples, one key per minibatch; folded off k, so that the
-      # categorical head's permutations are the ones they were before the head existed.
-      k_ent = jax.random.split(jax.random.fold_in(k, 1), pcfg.num_minibatches)
+      # categorical head's permutations are the ones they were before the head existed. Not
+      # fold_in(k, 1): that is split(k)[1], the key permutation's shuffle draws its sort keys
+      # from (its first round).
+      k_ent = jax.random.split(jax.random.fold_in(k, 2), pcfg.num_minibatches)
       return jax.lax.scan(minibatch, carry, (mb, k_ent))
 
     (params, opt), aux = jax.lax.scan(
@@ -418,29 +420,32 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     # The training environment: evaluation sees its observation noise and delay too.
     state = jax.vmap(env.reset)(jax.random.split(key, cfg.eval_envs))
     z = jnp.zeros((cfg.eval_envs,))
-    carry = (state, jnp.zeros((cfg.eval_envs,), bool), z, z, z, jnp.int32(0))
+    carry = (state, jnp.zeros((cfg.eval_envs,), bool), z, z, z, z, jnp.int32(0))
 
     def cond(c):
-      return (c[5] < horizon) & ~c[1].all()
+      return (c[-1] < horizon) & ~c[1].all()
 
     def body(c):
-      s, done, win, drop, dist, t = c
+      s, done, win, drop, bad, dist, t = c
       s2 = jax.vmap(env.step)(s, policy(s.obs))
       first = (~done) & (s2.done > 0)
       win = jnp.where(first, s2.metrics["success"], win)
       drop = jnp.where(first, s2.metrics["dropped"], drop)
+      bad = jnp.where(first, s2.metrics["nonfinite"], bad)
       dist = jnp.where(done, dist, s2.metrics["distance_mm"])
       keep = lambda a, b: jnp.where(  # noqa: E731
         done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b
       )
       s2 = jax.tree.map(keep, s, s2)
-      return (s2, done | (s2.done > 0), win, drop, dist, t + 1)
+      return (s2, done | (s2.done > 0), win, drop, bad, dist, t + 1)
 
-    _, _, win, drop, dist, _ = jax.lax.while_loop(cond, body, carry)
+    _, _, win, drop, bad, dist, _ = jax.lax.while_loop(cond, body, carry)
+    finite = 1.0 - bad  # a non-finite trial has no final distance (its step reports 0 mm)
     return {
       "eval/success": win.mean(),
       "eval/drop": drop.mean(),
-      "eval/final_error_mm": dist.mean(),
+      "eval/nonfinite": bad.mean(),
+      "eval/final_error_mm": (dist * finite).sum() / finite.sum(),  # NaN if none is finite
     }
 
   return Trainer(

@@ -12,6 +12,7 @@ import importlib.util
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -160,6 +161,17 @@ def test_results_round_trip_through_json_and_csv(swept, tmp_path):
   assert ev.load_results(tmp_path / "old.json") == swept.records
 
 
+def test_policy_names_are_unique_as_file_names(tmp_path):
+  # "a b" and "a_b" had written one heat map; "x x x#2" had named two policies x#2.
+  src = ROOT / "policies" / "paper_bc.npz"
+  for name in ("a b", "a_b", "x", "x#2"):
+    shutil.copy(src, tmp_path / f"{name}.npz")
+  specs = [str(tmp_path / f"{n}.npz") for n in ("a b", "a_b", "x", "x", "x#2")]
+  names = [p.name for p in ev.load_policies(specs, include_expert=False)]
+  assert names == ["a b", "a_b#2", "x", "x#2", "x#2#2"], names
+  assert len({ev.safe_name(n) for n in names}) == len(names)
+
+
 def test_static_friction_axis_maps_to_the_envs_range():
   setting = ev.Grid(friction=(0.3,), mass_g=(150,), static_friction_ratio=(1.0, 1.25)).settings
   assert [s["static_friction_ratio"] for s in setting] == [1.0, 1.25]
@@ -185,6 +197,12 @@ def test_bad_grids_rejected_by_the_cli():
       {},
     ),
     "no such run folder, checkpoint or policy file": (["no/such/run"], {}),
+    # Within the grip radius of the start: every policy "succeeds" at once (hold did, 1.00).
+    "goals must lie beyond +-10 mm (the grip radius": (["--goals", "5", "40"], {}),
+    "obs delay values must be at most the episode's 150 steps, got [0, 160]": (
+      ["--obs-delay", "0", "160", "--objects", "cuboid"],
+      {},
+    ),
     "--video needs an OpenGL backend": (["--video", "1", "--objects", "cuboid"], no_gl),
   }
   # In parallel: each process imports jax and mujoco (about 2 s) before it checks anything.
@@ -445,6 +463,12 @@ def test_write_video_leaves_no_partial_file(tmp_path):
   with pytest.raises(ValueError, match="no frames"):
     render.write_video([], tmp_path / "empty.mp4", fps=10.0)
   assert not (tmp_path / "empty.mp4").exists()
+  # OpenCV drops a frame it cannot write without a word (here one of another size; a full disk
+  # likewise): the short video is refused, and nothing is published under the final name.
+  odd = [*frames[:3], np.zeros((24, 32, 3), np.uint8)]
+  with pytest.raises(OSError, match="short.mp4: the video holds 3 of its 4 frames"):
+    render.write_video(odd, tmp_path / "short.mp4", fps=10.0)
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["v.gif", "v.mp4"]
 
 
 def test_a_grid_too_big_for_memory_is_refused_before_it_runs():
@@ -477,6 +501,8 @@ def test_cli_evaluates_a_numpy_policy_file(cli, swept, policy_file, tmp_path, ca
   """The command line on the fixture's grid: same records (same seed), table and files."""
   cache = jax.config.jax_compilation_cache_dir or str(tmp_path / "cache")
   out = tmp_path / "out"
+  out.mkdir()
+  (out / "heatmap_gone.png").write_bytes(b"an earlier sweep's policy")
   rc = cli.main([str(policy_file), "hold", *TINY_FLAGS, "--out", str(out), "--cache", cache])
   printed = capsys.readouterr().out
   assert rc == 0
@@ -487,6 +513,21 @@ def test_cli_evaluates_a_numpy_policy_file(cli, swept, policy_file, tmp_path, ca
   assert ev.load_results(out / "results.csv") == swept.records
   for f in ("table.txt", "results.json", "heatmap_rand.png", "trajectories_expert.png"):
     assert (out / f).stat().st_size > 0, f
+  # An earlier sweep's plots do not stay beside results they do not show; nor after --no-plots.
+  assert not (out / "heatmap_gone.png").exists()
+  again = [str(policy_file), "hold", *TINY_FLAGS, "--out", str(out), "--cache", cache, "--no-plots"]
+  assert cli.main(again) == 0  # the same program, from the store
+  assert not list(out.glob("heatmap_*.png")) and not list(out.glob("trajectories_*.png"))
+  assert "goals [" not in (out / "table.txt").read_text().splitlines()[1]  # random goals
+
+
+def test_program_key_covers_the_settings_a_trace_reads():
+  # JAX_DEFAULT_MATMUL_PRECISION=highest had been served the default-precision program.
+  args = (np.zeros(3, np.float32),)
+  key = ev._program_key(EnvConfig(), 150, args)
+  with jax.default_matmul_precision("highest"):
+    assert ev._program_key(EnvConfig(), 150, args) != key
+  assert ev._program_key(EnvConfig(), 150, args) == key
 
 
 def test_policy_with_velocity_observations_is_refused(cli, tmp_path, capsys):

@@ -97,6 +97,19 @@ def test_export_cli_from_a_checkpoint(tmp_path):
   meta = pol.metadata
   assert meta["demos"]["sha256"] == training.make_trainer(cfg).demos.to_dict()["sha256"]
   assert (meta["epochs"], meta["eval_success"], meta["trained_on"]) == (1, 0.75, trained_on)
+  # A checkpoint that names its demonstrations (written since 2026-12-22) is exported with
+  # those, not with the file as it is now (re-recorded since, say: another SHA-256).
+  current = training.make_trainer(cfg).demos.to_dict()
+  trained = {**current, "sha256": "0" * 64}
+  checkpoint.save(run_dir / "checkpoints", 2, ts, {**record, "demos": trained})
+  r = subprocess.run(
+    [sys.executable, "-m", "regrasp_mjx.export", str(run_dir), "--out", str(out)],
+    capture_output=True,
+    text=True,
+    timeout=300,
+  )
+  assert r.returncode == 0, r.stderr
+  assert load_policy(out).metadata["demos"] == trained
   # Writing over the source (or anything resume reads) is refused, and the checkpoint stays.
   ckpt = run_dir / "checkpoints" / "ckpt_000001.npz"
   before = ckpt.read_bytes()

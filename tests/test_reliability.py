@@ -675,6 +675,9 @@ def test_nan_faults_reset_their_environments_and_training_goes_on(fault_run):
   for r in rows:  # every metric written is finite
     for k, v in r.items():
       assert v == "" or np.isfinite(float(v)), (r["epoch"], k, v)
+  # The evaluation's trials meet the faults too (20 trials of up to 100 steps at 1% a step): they
+  # are counted, and left out of the final error, where each had added 0 mm.
+  assert all(0 < float(r["eval/nonfinite"]) < 1 for r in rows), [r["eval/nonfinite"] for r in rows]
   faults = [float(r["train/nonfinite"]) for r in rows[1:]]
   # 4,096 environment steps per epoch at 1%: about 41 faults each (0 has probability e^-41).
   assert all(10 <= n <= 100 for n in faults), faults

@@ -28,6 +28,15 @@ def _rows(path):
     return list(csv.DictReader(f))
 
 
+def test_an_error_names_a_checkpoint_only_where_one_was_saved(tmp_path):
+  # A diverged update within the first --checkpoint-every-s had pointed at a folder never made.
+  assert run._kept(tmp_path, 30.0) == (
+    "no checkpoint had been saved yet (one every 30 s: --checkpoint-every-s)"
+  )
+  checkpoint.save(tmp_path, 1, {"x": np.zeros(2)}, {"epoch": 1})
+  assert run._kept(tmp_path, 30.0) == f"the last good checkpoint is kept in {tmp_path}"
+
+
 def test_gail_learns_and_seeds_differ(gail_two_seeds):
   out, res, logged = gail_two_seeds
   rows = _rows(out / "metrics.csv")
