@@ -10,13 +10,19 @@ For each (algo, num_envs, seeds) it times three compiled programs over the same 
 ``epoch - rollout`` is what learning costs, ``rollout / epoch`` the share of collecting, and
 ``epoch / sim`` throughput is the share of pure simulation speed that training keeps. MJX's
 Newton solver stops when it converges, so a step's cost depends on the state: random actions
-and a policy's can cost differently (an untrained policy acts almost at random). All
+and a policy's can cost differently (an untrained policy acts almost at random). With
+``--warm-epochs E`` each configuration first trains E epochs, and the rollout and the epoch are
+timed from the state that reached (a policy that has learned the task, the states it visits):
+the rollout is then the simulation under that policy, the bound of any trainer's throughput
+there, its network's cost aside (0.1% of an epoch's op time, BENCHMARKS.md). All
 programs are lowered first and compiled concurrently; compile time is reported apart. Each
 program runs once to warm up, then ``--repeats`` times (the table takes the median). Prints a
 table and writes JSON. Settings other than the swept ones are the chosen preset's.
 
   python bench/train_scaling.py --preset gpu --num-envs 1024 4096 16384 65536 --seeds 1 2 8
   python bench/train_scaling.py --preset cpu --num-envs 32 64 --seeds 1 2 --repeats 2   # CPU
+  python bench/train_scaling.py --algos ppo --num-envs 4096 --seeds 1 --rollouts-all \
+    --warm-epochs 8 --tilt-shaping 2000   # PPO timed after it learned, as Brax's is read
 """
 
 from __future__ import annotations
@@ -70,13 +76,13 @@ def _programs(cfg, profile: bool):
 
   def epoch(ts):
     ts, m = trainer.epoch(ts)
-    return ts, m["env_steps"]
+    return ts, (m["env_steps"], m["train/success_rate"])
 
   out = [("sim", jax.jit(sim).lower(jax.random.PRNGKey(0)), lambda: (jax.random.PRNGKey(1),))]
-  if profile:
-    low = jax.jit(training.over_seeds(rollouts, s, n)).lower(state)
-    out.append(("rollout", low, lambda: (state,)))
   holder = {"ts": jax.tree.map(lambda x: x.copy(), state)}  # the epoch donates its own copy
+  if profile:  # from the epochs' state (the initial one, or the one --warm-epochs trained)
+    low = jax.jit(training.over_seeds(rollouts, s, n)).lower(state)
+    out.append(("rollout", low, lambda: (holder["ts"],)))
 
   def epoch_args():
     return (holder["ts"],)
@@ -98,6 +104,15 @@ def main():
     action="store_true",
     help="time the rollout program at every batch size (default: at the preset's only)",
   )
+  p.add_argument(
+    "--warm-epochs",
+    type=int,
+    default=0,
+    help="train this many epochs first and time the rollout and the epoch from there",
+  )
+  p.add_argument(
+    "--tilt-shaping", type=float, default=None, help="EnvConfig.tilt_shaping (default: preset's)"
+  )
   p.add_argument("--out", type=pathlib.Path, default=None)
   args = p.parse_args()
   from regrasp_mjx import cmdline, io
@@ -118,6 +133,10 @@ def main():
   t0 = time.perf_counter()
   for algo, n, s, profile in jobs:
     cfg = dataclasses.replace(PRESETS[args.preset](algo=algo), num_envs=n, seeds=s)
+    if args.tilt_shaping is not None:
+      cfg = dataclasses.replace(
+        cfg, env=dataclasses.replace(cfg.env, tilt_shaping=args.tilt_shaping)
+      )
     progs, holder = _programs(cfg, profile)
     for name, low, argf in progs:
       lowered.append(((algo, n, s), cfg, name, low, argf, holder))
@@ -128,6 +147,18 @@ def main():
   compile_s = time.perf_counter() - t0
   print(f"lowered {len(lowered)} programs in {lower_s:.1f} s, compiled them in {compile_s:.1f} s")
 
+  warm: dict[tuple, list[float]] = {}  # key: the success rate of each warm-up epoch
+  for (key, _, name, _, _, holder), fn in zip(lowered, compiled, strict=True):
+    if name != "epoch" or not args.warm_epochs:
+      continue
+    t = time.perf_counter()
+    for _ in range(args.warm_epochs):
+      holder["ts"], (_, success) = fn(holder["ts"])
+      warm.setdefault(key, []).append(round(float(jax.device_get(success).mean()), 3))
+    print(
+      f"{key[0]} {key[1]} envs x {key[2]} seeds: {args.warm_epochs} warm-up epochs in "
+      f"{time.perf_counter() - t:.1f} s, training success per epoch {warm[key]}"
+    )
   times: dict[tuple, dict[str, float]] = {}
   for (key, cfg, name, _, argf, holder), fn in zip(lowered, compiled, strict=True):
     runs = []
@@ -163,8 +194,11 @@ def main():
       "epoch_s": round(t["epoch"], 4),
       "sim_s": round(t["sim"], 4),
     }
+    if key_warm := warm.get((algo, n, s)):
+      row["warm_success"] = key_warm
     if "rollout" in t:
       row["rollout_s"] = round(t["rollout"], 4)
+      row["rollout_env_steps_per_s"] = round(env_steps / t["rollout"])
       row["share_rollout"] = round(t["rollout"] / t["epoch"], 3)
       row["share_learning"] = round((t["epoch"] - t["rollout"]) / t["epoch"], 3)
       row["random_over_policy_actions"] = round(t["sim"] / t["rollout"], 3)
@@ -198,6 +232,8 @@ def main():
     "lower_s": round(lower_s, 1),
     "compile_s": round(compile_s, 1),
     "repeats": args.repeats,
+    "warm_epochs": args.warm_epochs,
+    "tilt_shaping": args.tilt_shaping,
     "peak_bytes_in_use": peak,
     "rows": rows,
   }

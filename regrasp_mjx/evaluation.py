@@ -160,7 +160,8 @@ class Grid:
       assets.check_object(o)
     if len(set(self.objects)) != len(self.objects):
       raise ValueError(f"objects axis has repeated values: {list(self.objects)}")
-    # Same bounds as EnvConfig's friction_range and mass_range_g.
+    # Same bounds as EnvConfig's friction_range and mass_range_g (its friction angle, which
+    # needs the env's wrist limit, is checked by the sweep).
     fr = _floats(self.friction, "friction", "", positive=True)
     if max(fr) > 2:
       raise ValueError(f"friction values must be <= 2, got {max(fr)}")
@@ -982,6 +983,14 @@ class Evaluator:
       raise ValueError(
         f"goals must lie beyond +-{base.grip_radius_mm:g} mm (the grip radius: a goal within it "
         f"is gripped where the object starts, 0 mm), got {list(grid.goals_mm)}"
+      )
+    static_top = max(grid.friction) * max(grid.static_friction_ratio)
+    if static_top >= math.tan(base.wrist_limit_rad):
+      raise ValueError(
+        f"friction x static friction ratio must stay below tan(wrist_limit_rad "
+        f"{base.wrist_limit_rad:g}) = {math.tan(base.wrist_limit_rad):.3f}, where the object "
+        f"no longer slides at the wrist's limit, got {max(grid.friction):g} x "
+        f"{max(grid.static_friction_ratio):g} = {static_top:g}"
       )
     if max(grid.obs_delay_steps) > base.episode_steps:
       raise ValueError(

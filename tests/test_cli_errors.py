@@ -292,7 +292,7 @@ def _cases(d: pathlib.Path) -> list[tuple[list[str], str | tuple[str, ...]]]:
     (sim + ["--friction", "1.3"], "--friction 1.3: the highest static friction, 1.3 (friction"),
     (
       sim + ["--friction", "0.5", "--static-friction-ratio", "3"],
-      "the highest static friction, 1.5 (friction_range x static_friction_ratio_range), must",
+      "--friction 0.5 --static-friction-ratio 3: the highest static friction, 1.5 (friction_",
     ),
     (sim + ["--noise-sigma", "nan"], "--noise-sigma must be a finite number >= 0, got nan"),
     (sim + ["--camera-fps", "inf"], "--camera-fps must be a finite number > 0, got inf"),

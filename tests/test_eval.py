@@ -199,6 +199,11 @@ def test_bad_grids_rejected_by_the_cli():
     "no such run folder, checkpoint or policy file": (["no/such/run"], {}),
     # Within the grip radius of the start: every policy "succeeds" at once (hold did, 1.00).
     "goals must lie beyond +-10 mm (the grip radius": (["--goals", "5", "40"], {}),
+    # tan(0.88 rad) = 1.21: the object would not slide at the wrist's limit (train.py refuses it)
+    "friction x static friction ratio must stay below tan(wrist_limit_rad 0.88) = 1.210": (
+      ["--friction", "0.3", "0.5", "--static-friction-ratio", "1", "3", "--objects", "cuboid"],
+      {},
+    ),
     "obs delay values must be at most the episode's 150 steps, got [0, 160]": (
       ["--obs-delay", "0", "160", "--objects", "cuboid"],
       {},
@@ -518,7 +523,9 @@ def test_cli_evaluates_a_numpy_policy_file(cli, swept, policy_file, tmp_path, ca
   again = [str(policy_file), "hold", *TINY_FLAGS, "--out", str(out), "--cache", cache, "--no-plots"]
   assert cli.main(again) == 0  # the same program, from the store
   assert not list(out.glob("heatmap_*.png")) and not list(out.glob("trajectories_*.png"))
-  assert "goals [" not in (out / "table.txt").read_text().splitlines()[1]  # random goals
+  assert "|goal| in [30, 50] mm" in (out / "table.txt").read_text().splitlines()[1]  # random
+  explicit = dataclasses.replace(swept, grid=ev.Grid(**TINY, goals_mm=(-40.0, 40.0)))
+  assert ev.full_report(explicit).splitlines()[1] == "2 trials per cell, goals [-40.0, 40.0] mm"
 
 
 def test_program_key_covers_the_settings_a_trace_reads():

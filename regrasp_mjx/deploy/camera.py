@@ -86,9 +86,7 @@ class ImageFolderSource(FrameSource):
     self._i = 0
     self._closed = False
     if size is not None:
-      first = cv2.imread(str(self.files[0]), cv2.IMREAD_UNCHANGED)
-      if first is None:
-        raise SourceError(f"image {self.files[0]}: unreadable (not an image format OpenCV reads)")
+      first = _imread(self.files[0])
       _check_size(f"image folder {self.folder} ({self.files[0].name})", first.shape, size)
 
   def read(self) -> tuple[np.ndarray | None, float]:
@@ -98,9 +96,7 @@ class ImageFolderSource(FrameSource):
     if self._i >= len(self.files):
       return None, t
     f = self.files[self._i]
-    frame = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-    if frame is None:
-      raise SourceError(f"image {f}: unreadable (not an image format OpenCV reads)")
+    frame = _imread(f)
     if frame.dtype != np.uint8:
       raise SourceError(f"image {f}: {frame.dtype} pixels, expected 8-bit")
     if frame.ndim == 3 and frame.shape[2] == 4:
@@ -127,9 +123,15 @@ class VideoCaptureSource(FrameSource):
       if live:  # a request; the driver picks its nearest mode, read back below
         self._cap.set(cv2.CAP_PROP_FRAME_WIDTH, size[0])
         self._cap.set(cv2.CAP_PROP_FRAME_HEIGHT, size[1])
-      got = (self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT), self._cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+      got = (
+        int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+        int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+      )
+      if got == (0, 0) and live:  # a backend that knows its size only once it has grabbed
+        ok, frame = self._cap.read()
+        got = frame.shape[:2] if ok else got
       try:
-        _check_size(self.name, tuple(int(v) for v in got), size)
+        _check_size(self.name, got, size)
       except SourceError:
         self.close()
         raise
@@ -246,6 +248,13 @@ def open_source(
     f"frame source {text!r}: no such file or directory (expected a folder of images, a video "
     "file, a camera index, 'realsense' or 'realsense:SERIAL')"
   )
+
+
+def _imread(path: pathlib.Path) -> np.ndarray:
+  frame = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+  if frame is None:
+    raise SourceError(f"image {path}: unreadable (not an image format OpenCV reads)")
+  return frame
 
 
 def _check_size(name: str, shape: tuple[int, ...], size: tuple[int, int]) -> None:

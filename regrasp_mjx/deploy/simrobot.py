@@ -766,12 +766,22 @@ def _check_flags(args) -> None:
       f"--duration-s must be a finite number >= 0 (leave it out to serve until SIGINT), "
       f"got {args.duration_s}"
     )
-  config.check_env_flags(  # the twin's EnvConfig checks, each flag's alone
+  friction = _range(args.friction, "--friction")
+  ratio = args.static_friction_ratio
+  both = (
+    f"{args.friction} --static-friction-ratio {ratio:g}" if args.friction and ratio != 1 else None
+  )
+  config.check_env_flags(  # the twin's EnvConfig checks, each flag's alone, then the pair
     args.object,
     (
-      ("--friction", args.friction, {"friction_range": _range(args.friction, "--friction")}),
+      ("--friction", args.friction, {"friction_range": friction}),
       ("--mass-g", args.mass_g, {"mass_range_g": _range(args.mass_g, "--mass-g")}),
       ("--grip-latency-s", args.grip_latency_s, {"grip_latency_s": args.grip_latency_s}),
+      (
+        "--friction",
+        both,
+        {"friction_range": friction, "static_friction_ratio_range": (ratio, ratio)},
+      ),
     ),
   )
 
