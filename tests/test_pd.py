@@ -55,6 +55,21 @@ def test_safety_filter_passes_the_feedback_times():
       i * 0.02, target_rad=0.0, grip=0.0, angle_rad=y, t_feedback=t_fb, t_marker=i * 0.02
     )
   assert out.mode is pd.Mode.RUN and out.velocity_rad_s == pytest.approx(-0.5)
+  # A clock-offset estimate that moves between two samples moves t_feedback, not the robot's own
+  # times (t_angle), which the derivative takes.
+  c = pd.PDController(kp=0.0, kd=0.01, dt=0.02, max_rate_rad_s=10.0)
+  f = pd.SafetyFilter(c, pd.Watchdog(hold_s=0.1, stop_s=0.5))
+  for i, (t_fb, t_robot, y) in enumerate([(0.0, 5.0, 0.0), (0.03, 5.04, 0.04)]):
+    out = f.step(
+      i * 0.02,
+      target_rad=0.0,
+      grip=0.0,
+      angle_rad=y,
+      t_feedback=t_fb,
+      t_angle=t_robot,
+      t_marker=i * 0.02,
+    )
+  assert out.velocity_rad_s == pytest.approx(-0.5)  # 1 rad/s over the robot's 0.04 s, not 0.03
 
 
 def test_pd_rate_and_position_limits():

@@ -327,8 +327,11 @@ class SafetyFilter:
     t_feedback: float | None,
     t_marker: float | None,
     fault: bool = False,
+    t_angle: float | None = None,
   ) -> SafeCommand:
-    """One control tick at ``now``; ``t_feedback`` is when ``angle_rad`` arrived (caller clock)."""
+    """One control tick at ``now``; ``t_feedback`` is when ``angle_rad`` was measured (caller
+    clock), ``t_angle`` the same instant on a clock the derivative can difference (the robot's
+    own; default ``t_feedback``, which a changing clock-offset estimate would move)."""
     limit = self.pd.limit_rad
     angle_ok = _plausible(angle_rad) and _finite(t_feedback)
     if angle_ok:
@@ -357,7 +360,7 @@ class SafetyFilter:
     self._counts[f"tick:{mode.value}"] += 1
 
     if mode is Mode.RUN:
-      out = self.pd.step(target_rad, angle_rad, t_feedback)
+      out = self.pd.step(target_rad, angle_rad, t_feedback if t_angle is None else t_angle)
       self._safe_target, self._grip = out.command_rad, float(grip)
       return SafeCommand(mode, out.command_rad, out.velocity_rad_s, self._grip)
     self.pd.pause()

@@ -1093,6 +1093,9 @@ class _Feedback(NamedTuple):
   faults: int
   t_meas: float
   seq: int
+  t_robot: float
+  """The robot's send time on its own clock: the PD derivative's time base, which an updated
+  clock-offset estimate (``t_meas`` = ``t_robot`` + offset) does not move."""
 
 
 def observation_fn(
@@ -1232,6 +1235,7 @@ class Controller:
             int(body.faults),
             t_meas,
             msg.seq,
+            msg.t_send,
           )
 
   def _process_frames(self) -> None:
@@ -1460,6 +1464,7 @@ class Controller:
         grip=grip,
         angle_rad=angle,
         t_feedback=t_fb,
+        t_angle=fb.t_robot if fb is not None else None,
         t_marker=t_mk,
         fault=fb is not None and fb.faults != 0,
       )
