@@ -411,7 +411,9 @@ def make_trainer(cfg: TrainConfig) -> Trainer:
     """Greedy policy on eval_envs random-goal trials; each trial ends at its first done.
 
     A while loop over the whole batch stops as soon as every trial has ended, so a good policy
-    is evaluated in about its episode length rather than the full horizon.
+    is evaluated in about its episode length rather than the full horizon. ``eval/nonfinite`` is
+    the share of trials that ended non-finite; ``eval/final_error_mm`` averages the others
+    (NaN when none is left).
     """
     policy = lambda obs: jnp.argmax(  # noqa: E731
       nets_lib.policy_logits(nets, ts.policy_params, nets_lib.normalize(nets, ts.normalizer, obs)),
