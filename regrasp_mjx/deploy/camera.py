@@ -228,7 +228,7 @@ def open_source(
   text = os.fspath(spec)
   if text.strip() == "":
     raise SourceError("frame source '': empty")
-  if text == "realsense" or text.startswith("realsense:"):
+  if is_realsense(text):
     serial = text.partition(":")[2] or None
     if text.endswith(":"):
       raise SourceError(f"frame source {text!r}: give a serial after 'realsense:' or none")
@@ -248,6 +248,11 @@ def open_source(
     f"frame source {text!r}: no such file or directory (expected a folder of images, a video "
     "file, a camera index, 'realsense' or 'realsense:SERIAL')"
   )
+
+
+def is_realsense(spec: str | int | os.PathLike) -> bool:
+  """``spec`` names a RealSense camera (``realsense`` or ``realsense:SERIAL``)."""
+  return isinstance(spec, str) and (spec == "realsense" or spec.startswith("realsense:"))
 
 
 def _imread(path: pathlib.Path) -> np.ndarray:

@@ -401,7 +401,7 @@ def open_camera(
     except OSError as e:
       raise ValueError(f"{flag} {spec}: cannot bind {bind[0]} ({os_reason(e)})") from None
   options = {}
-  if fps is not None and (spec == "realsense" or spec.startswith("realsense:")):
+  if fps is not None and camera_lib.is_realsense(spec):
     if not float(fps).is_integer():
       raise ValueError(f"--camera-fps {fps:g}: a RealSense stream takes a whole number of fps")
     options["fps"] = int(fps)
