@@ -5,4 +5,52 @@ own modules (``regrasp_mjx.env``, ``regrasp_mjx.ppo`` ...), and ``regrasp_mjx.de
 numpy and OpenCV alone.
 """
 
+import os as _os
+import platform as _platform
+import sys as _sys
+
 __version__ = "0.1.0"
+
+
+def mujoco_gl_error() -> str | None:
+  """Why MuJoCo would refuse this process's ``MUJOCO_GL`` when it is imported (its own rule, in
+  ``mujoco/rendering/classic/gl_context.py``), or None. MuJoCo raises it from its import, so a
+  command's mistyped backend had ended in a traceback before any of the command's own checks."""
+  gl = _os.environ.get("MUJOCO_GL", "").lower().strip()
+  backends = {"Linux": ["egl", "osmesa", "glx"], "Windows": ["wgl"], "Darwin": ["cgl"]}.get(
+    _platform.system(), []
+  ) + ["glfw"]
+  switches = {
+    "",
+    "disable",
+    "disabled",
+    "off",
+    "false",
+    "0",
+    "enable",
+    "enabled",
+    "on",
+    "true",
+    "1",
+  }
+  if gl in switches or gl in backends:
+    return None
+  return (
+    f"MUJOCO_GL={_os.environ['MUJOCO_GL']!r} is no rendering backend MuJoCo knows; expected "
+    f"{', '.join(backends)} or disable (offscreen: egl on a GPU, osmesa on a CPU)"
+  )
+
+
+def _a_command() -> bool:
+  """This process runs one of the project's commands (train.py, eval.py, bench/,
+  ``python -m regrasp_mjx...``), not a program that imports the package."""
+  argv = getattr(_sys, "orig_argv", _sys.argv)
+  if "-m" in argv[:-1] and argv[argv.index("-m") + 1].startswith("regrasp_mjx"):
+    return True
+  script = next((a for a in argv[1:] if not a.startswith("-")), "")
+  return _os.path.basename(script) in ("train.py", "eval.py") or "bench" in script.split(_os.sep)
+
+
+if _a_command() and (_gl_error := mujoco_gl_error()):
+  print(f"error: {_gl_error}", file=_sys.stderr)
+  raise SystemExit(2)

@@ -362,6 +362,30 @@ def test_every_command_rejects_bad_input_in_one_line(files):
   assert not any((files / name).exists() for name in ("t.csv", "t.npz", "big"))
 
 
+def test_a_mistyped_mujoco_gl_is_one_line_not_mujocos_traceback():
+  # MuJoCo refuses an unknown MUJOCO_GL from its import, before any command's own checks.
+  env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT), "MUJOCO_GL": "bogus"}
+  commands = [
+    [sys.executable, str(ROOT / "train.py"), "--epochs", "1"],
+    [sys.executable, str(ROOT / "eval.py")],
+    [sys.executable, "-m", "regrasp_mjx.deploy.simrobot", "--duration-s", "0.1"],
+  ]
+  want = "error: MUJOCO_GL='bogus' is no rendering backend MuJoCo knows; expected egl, osmesa"
+  for argv in commands:
+    r = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.startswith(want), (argv, r.stderr)
+    assert len(r.stderr.splitlines()) == 1, r.stderr
+  # A program that imports the package is not stopped (MuJoCo, imported later, says it itself).
+  r = subprocess.run(
+    [sys.executable, "-c", "import regrasp_mjx; print(regrasp_mjx.mujoco_gl_error() is None)"],
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=60,
+  )
+  assert r.returncode == 0 and r.stdout == "False\n", r.stderr
+
+
 def test_importing_the_trainers_prints_nothing():
   # mujoco-mjx prints two lines on stdout about its optional Warp backend when imported without
   # it; regrasp_mjx.mjx_import, imported first by every module that imports MJX or Brax, drops

@@ -182,7 +182,7 @@ def test_static_friction_axis_maps_to_the_envs_range():
 
 
 def test_bad_grids_rejected_by_the_cli():
-  no_gl = {"MUJOCO_GL": "no-such-backend"}
+  no_gl = {"MUJOCO_GL": "glx", "DISPLAY": ""}  # a backend MuJoCo knows, with no X server to use
   cases = {
     "empty friction axis": (["--friction"], {}),
     "mass values must be finite and > 0 g, got -5.0": (["--mass", "-5"], {}),
