@@ -41,12 +41,17 @@ def mujoco_gl_error() -> str | None:
   )
 
 
+_NO_MUJOCO = ("regrasp_mjx.deploy.run", "regrasp_mjx.deploy.calibrate", "regrasp_mjx.deploy.slide")
+"""The robot side's commands, which never import MuJoCo: its MUJOCO_GL is not theirs to judge."""
+
+
 def _a_command() -> bool:
-  """This process runs one of the project's commands (train.py, eval.py, bench/,
+  """This process runs one of the project's commands that use MuJoCo (train.py, eval.py, bench/,
   ``python -m regrasp_mjx...``), not a program that imports the package."""
   argv = getattr(_sys, "orig_argv", _sys.argv)
-  if "-m" in argv[:-1] and argv[argv.index("-m") + 1].startswith("regrasp_mjx"):
-    return True
+  if "-m" in argv[:-1]:
+    module = argv[argv.index("-m") + 1]
+    return module.startswith("regrasp_mjx") and module not in _NO_MUJOCO
   script = next((a for a in argv[1:] if not a.startswith("-")), "")
   return _os.path.basename(script) in ("train.py", "eval.py") or "bench" in script.split(_os.sep)
 

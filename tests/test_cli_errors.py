@@ -375,6 +375,15 @@ def test_a_mistyped_mujoco_gl_is_one_line_not_mujocos_traceback():
     r = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.startswith(want), (argv, r.stderr)
     assert len(r.stderr.splitlines()) == 1, r.stderr
+  # The robot side's controller never imports MuJoCo: its MUJOCO_GL is not judged.
+  r = subprocess.run(
+    [sys.executable, "-m", "regrasp_mjx.deploy.run", "--help"],
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=60,
+  )
+  assert r.returncode == 0 and "--policy" in r.stdout, r.stderr
   # A program that imports the package is not stopped (MuJoCo, imported later, says it itself).
   r = subprocess.run(
     [sys.executable, "-c", "import regrasp_mjx; print(regrasp_mjx.mujoco_gl_error() is None)"],
