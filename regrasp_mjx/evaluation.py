@@ -502,6 +502,16 @@ def mlp_action(w, b, obs_mean, obs_std, obs_clip, obs: jax.Array) -> jax.Array:
 
 
 # ------------------------------------------------------------------------------------- rollout
+def finite_errors(obj_mm, goal_mm, gripped, grip_pos_mm, metrics) -> tuple[jax.Array, jax.Array]:
+  """(distance to the goal, overshoot past the grip position) a step leaves, in mm: its own
+  metrics', or, for a step that went non-finite (whose metrics measure the object at 0 mm), the
+  state's before it (``obj_mm``, ``gripped``): the last finite ones are the honest errors."""
+  bad = metrics["nonfinite"] > 0
+  dist = jnp.where(bad, jnp.abs(obj_mm - goal_mm), metrics["distance_mm"])
+  last_over = jnp.where(gripped, jnp.abs(obj_mm - grip_pos_mm), 0.0)
+  return dist, jnp.where(bad, last_over, metrics["overshoot_mm"])
+
+
 class TrialSummary(NamedTuple):
   """Per-trial outcome, [B] each (B = policies x trials, policy-major)."""
 
@@ -603,11 +613,7 @@ def make_rollout(env, paper_steps: int) -> Callable[..., RolloutOutput]:
       grip_now = new.gripped & ~tasks.gripped
       dropped = m["dropped"] > 0
       bad = m["nonfinite"] > 0
-      # A non-finite step reports distance 0; the last finite distance is the honest error.
-      dist = jnp.where(bad, jnp.abs(obj - tasks.goal_mm), m["distance_mm"])
-      # Likewise the overshoot (the step's measures the object's 0 against the grip position).
-      last_over = jnp.where(tasks.gripped, jnp.abs(obj - tasks.grip_pos_mm), 0.0)
-      over = jnp.where(bad, last_over, m["overshoot_mm"])
+      dist, over = finite_errors(obj, tasks.goal_mm, tasks.gripped, tasks.grip_pos_mm, m)
       timeout = (step >= paper_steps) & ~new.gripped
       paper_end = paper_open & (grip_now | dropped | bad | timeout)
       end = active & ((done > 0) | timeout)

@@ -17,6 +17,7 @@ import subprocess
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -159,6 +160,23 @@ def test_results_round_trip_through_json_and_csv(swept, tmp_path):
   old = [{k: v for k, v in r.items() if k != "static_friction_ratio"} for r in swept.records]
   ev.write_json(tmp_path / "old.json", old, {})
   assert ev.load_results(tmp_path / "old.json") == swept.records
+
+
+def test_a_step_gone_non_finite_keeps_the_last_finite_errors():
+  # Its metrics measure the object at 0 mm: the overshoot had been |0 - grip position|.
+  obj, goal, gripped, grip_pos = (jnp.array(v) for v in ([38.0, 38.0], 40.0, [True, False], 35.0))
+  m = {
+    "nonfinite": jnp.array([1.0, 1.0]),
+    "distance_mm": jnp.zeros(2),  # what the env reports for a non-finite step
+    "overshoot_mm": jnp.array([35.0, 0.0]),  # |0 - 35| for the gripped one
+  }
+  dist, over = ev.finite_errors(obj, goal, gripped, grip_pos, m)
+  np.testing.assert_allclose(dist, [2.0, 2.0])
+  np.testing.assert_allclose(over, [3.0, 0.0])
+  fine = {**m, "nonfinite": jnp.zeros(2), "distance_mm": jnp.array([1.0, 4.0])}
+  dist, over = ev.finite_errors(obj, goal, gripped, grip_pos, fine)  # a finite step: its own
+  np.testing.assert_allclose(dist, [1.0, 4.0])
+  np.testing.assert_allclose(over, [35.0, 0.0])
 
 
 def test_policy_names_are_unique_as_file_names(tmp_path):
