@@ -14,7 +14,6 @@ import time
 
 _START = time.perf_counter()  # before the imports: "total" counts the whole process
 
-import contextlib  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 import pathlib  # noqa: E402
@@ -191,11 +190,14 @@ def main(argv=None) -> int:
   from regrasp_mjx import run
 
   try:
-    res = run.train(cfg, out, resume=args.resume is not None, progress=not args.no_progress)
+    res = run.train(
+      cfg,
+      out,
+      resume=args.resume is not None,
+      progress=not args.no_progress,
+      made_folder=args.resume is None and args.out is None,  # the default folder made above
+    )
   except (ValueError, OSError, run.TrainingError) as e:  # OSError: a full disk, say
-    if args.resume is None and args.out is None:  # the default folder made above, if still empty
-      with contextlib.suppress(OSError):
-        out.rmdir()
     print(f"error: {e}", file=sys.stderr)
     return 2
   succ = ", ".join(f"{s:.2f}" for s in res.eval_success)

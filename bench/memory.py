@@ -40,7 +40,8 @@ def main(argv=None) -> None:
   cfg = dataclasses.replace(PRESETS[args.preset](algo=args.algo), num_envs=args.num_envs)
   free = run.free_device_bytes()
   trainer = training.make_trainer(cfg)
-  template = training.jit_init(trainer).eval_shape(training.seed_keys(cfg))
+  init = training.jit_init(trainer)
+  template = init.eval_shape(training.seed_keys(cfg))  # traced once, for init's call too
   per_env = run.tree_bytes(template.env_state) / (cfg.seeds * cfg.num_envs)
   states = run.states_bytes(template, cfg)
   t0 = time.perf_counter()
@@ -48,7 +49,7 @@ def main(argv=None) -> None:
   compile_s = time.perf_counter() - t0
   resident = run.tree_bytes(template)
   need = {n: run.program_bytes(c, resident) for n, c in (("epoch", epoch), ("eval", evaluate))}
-  ts = training.shard_batch(training.jit_init(trainer)(training.seed_keys(cfg)))
+  ts = training.shard_batch(init(training.seed_keys(cfg)))
   for _ in range(args.epochs):
     ts, _ = epoch(ts)
   keys = jax.random.split(jax.random.PRNGKey(cfg.seed + EVAL_SEED_OFFSET), cfg.seeds)

@@ -12,6 +12,10 @@ import sys as _sys
 __version__ = "0.1.0"
 
 
+_GL_SWITCHES = {"", *"disable disabled off false 0 enable enabled on true 1".split()}
+"""MUJOCO_GL values that turn MuJoCo's rendering off or leave it its default, not a backend."""
+
+
 def mujoco_gl_error() -> str | None:
   """Why MuJoCo would refuse this process's ``MUJOCO_GL`` when it is imported (its own rule, in
   ``mujoco/rendering/classic/gl_context.py``), or None. MuJoCo raises it from its import, so a
@@ -20,20 +24,7 @@ def mujoco_gl_error() -> str | None:
   backends = {"Linux": ["egl", "osmesa", "glx"], "Windows": ["wgl"], "Darwin": ["cgl"]}.get(
     _platform.system(), []
   ) + ["glfw"]
-  switches = {
-    "",
-    "disable",
-    "disabled",
-    "off",
-    "false",
-    "0",
-    "enable",
-    "enabled",
-    "on",
-    "true",
-    "1",
-  }
-  if gl in switches or gl in backends:
+  if gl in _GL_SWITCHES or gl in backends:
     return None
   return (
     f"MUJOCO_GL={_os.environ['MUJOCO_GL']!r} is no rendering backend MuJoCo knows; expected "

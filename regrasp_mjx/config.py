@@ -252,11 +252,11 @@ class EnvConfig:
           f"static_friction_ratio_range must satisfy 1 <= lo <= hi <= 3, got {lo}, {hi}"
         )
     static_top = self.friction_bounds[1] * self.static_ratio_bounds[1]
-    if static_top >= math.tan(self.wrist_limit_rad):
+    if static_top >= self.max_static_friction:
       raise ValueError(
         f"the highest static friction, {static_top:g} (friction_range x "
         f"static_friction_ratio_range), must be below tan(wrist_limit_rad "
-        f"{self.wrist_limit_rad:g}) = {math.tan(self.wrist_limit_rad):.3f}: the object cannot "
+        f"{self.wrist_limit_rad:g}) = {self.max_static_friction:.3f}: the object cannot "
         "slide on a palm tilted to the wrist's limit, so those episodes cannot succeed"
       )
     if self.sim_dt > MAX_SIM_DT:
@@ -304,6 +304,12 @@ class EnvConfig:
     """|O_p| beyond which the object has left the palm and falls (``assets.support_mm``): 135 mm
     for the training cuboid on the pads."""
     return assets.support_mm(self.object, self.palm)
+
+  @property
+  def max_static_friction(self) -> float:
+    """tan(wrist_limit_rad): a static friction from here on holds the object on a palm tilted to
+    the wrist's limit (training's ranges and eval.py's grids stay below it)."""
+    return math.tan(self.wrist_limit_rad)
 
   @property
   def n_substeps(self) -> int:

@@ -138,9 +138,7 @@ class RegraspEnv(Env):
     nxt = stepped.replace(
       pipeline_state=jax.tree.map(reset_or, fresh.pipeline_state, stepped.pipeline_state),
       obs=reset_or(fresh.obs, stepped.obs),
-      info={
-        k: reset_or(fresh.info[k], v) if k in fresh.info else v for k, v in stepped.info.items()
-      },
+      info=jax.tree.map(reset_or, fresh.info, stepped.info),  # reset and step set the same keys
     )
     return nxt, stepped
 

@@ -991,10 +991,10 @@ class Evaluator:
         f"is gripped where the object starts, 0 mm), got {list(grid.goals_mm)}"
       )
     static_top = max(grid.friction) * max(grid.static_friction_ratio)
-    if static_top >= math.tan(base.wrist_limit_rad):
+    if static_top >= base.max_static_friction:
       raise ValueError(
         f"friction x static friction ratio must stay below tan(wrist_limit_rad "
-        f"{base.wrist_limit_rad:g}) = {math.tan(base.wrist_limit_rad):.3f}, where the object "
+        f"{base.wrist_limit_rad:g}) = {base.max_static_friction:.3f}, where the object "
         f"no longer slides at the wrist's limit, got {max(grid.friction):g} x "
         f"{max(grid.static_friction_ratio):g} = {static_top:g}"
       )

@@ -399,20 +399,24 @@ def train(
   resume: bool = False,
   progress: bool = True,
   log=print,
+  made_folder: bool = False,
 ) -> RunResult:
   """Trains ``cfg`` into ``out_dir`` (resuming its newest valid checkpoint when ``resume``).
 
   The run folder is locked (``io.lock_folder``) from before its checkpoints are read to the
   return: a second process in the same folder (two ``--resume``, one ``--out`` given twice)
-  is refused, where it would have interleaved checkpoints and logs with the first's."""
+  is refused, where it would have interleaved checkpoints and logs with the first's.
+  ``made_folder``: the caller made ``out_dir`` empty for this run (train.py's default folder),
+  so a run refused or stopped before it saved anything removes it, as one it made itself."""
   run_dir = pathlib.Path(out_dir)
-  existed = run_dir.exists()
+  remove_folder = made_folder or not run_dir.exists()
   held, made = [], []  # the lock's file; what this process wrote before its first checkpoint
   try:
     return _train(cfg, run_dir, resume, progress, log, held, made)
   except BaseException as e:
-    if held and made:  # a new run refused or failed before it saved anything: nothing left
-      _remove_unstarted(run_dir, made, remove_folder=not existed)
+    # A new run refused or stopped (Ctrl-C too) before it saved anything leaves nothing.
+    if (held and made) or (made_folder and not held):
+      _remove_unstarted(run_dir, made, remove_folder)
     if isinstance(e, jax.errors.JaxRuntimeError) and (oom := out_of_memory(e, "training", cfg)):
       raise oom from None  # while it ran (compile_fns names its programs' own)
     raise
@@ -472,7 +476,7 @@ def _train(cfg, run_dir, resume, progress, log, held, made) -> RunResult:
     ts, record, path = found
     _check_resume(record, cfg, trainer, path)  # before config.json changes
   io.atomic_write_json(run_dir / "config.json", cfg.to_dict())
-  if found is None and not resume:
+  if not resume:
     made.append(run_dir / "config.json")  # removed again if the run fails before it saves
   end_epoch = cfg.epochs  # this process trains start_epoch..end_epoch - 1
   if found is not None:

@@ -197,6 +197,12 @@ def test_a_new_run_stopped_before_it_saves_leaves_nothing(tmp_path):
   with pytest.raises(KeyboardInterrupt):
     run.train(cfg, tmp_path / "given", progress=False, log=stop)
   assert (tmp_path / "given").is_dir() and not any((tmp_path / "given").iterdir())
+  # train.py's default folder, made empty for the run (made_folder): it goes as one the run made
+  # (train.py had removed it only on the errors it caught, not on Ctrl-C).
+  (tmp_path / "default").mkdir()
+  with pytest.raises(KeyboardInterrupt):
+    run.train(cfg, tmp_path / "default", progress=False, log=stop, made_folder=True)
+  assert not (tmp_path / "default").exists()
 
 
 def test_out_of_memory_is_one_line_naming_the_flags():

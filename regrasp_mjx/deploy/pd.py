@@ -96,6 +96,7 @@ class PDController:
     self._prev_angle: float | None = None
     self._prev_t: float | None = None
     self._rate = 0.0
+    self._calls = 0  # the steps taken: the untimed samples' clock
     self._prev_command: float | None = None
     self.integral_rad = 0.0
     """The integral term ``I`` (rad), within ±i_limit_rad."""
@@ -109,15 +110,11 @@ class PDController:
     """Forgets the previous angle (no derivative kick on the next step); keeps the integral."""
     self._prev_angle, self._prev_t, self._rate = None, None, 0.0
 
-  def _angle_rate(self, angle_rad: float, t_angle: float | None) -> float:
+  def _angle_rate(self, angle_rad: float, t_angle: float) -> float:
     """y' (see the class): 0 on the first sample; a sample no newer than the last keeps the
     estimate and is not stored. Bounded by the protocol's velocity limit (two samples a
     microsecond apart would make it anything)."""
-    if t_angle is None:
-      if self._prev_angle is not None:
-        self._rate = (angle_rad - self._prev_angle) / self.dt
-      self._prev_angle = angle_rad
-    elif self._prev_t is None or t_angle > self._prev_t:
+    if self._prev_t is None or t_angle > self._prev_t:
       if self._prev_t is not None:
         rate = (angle_rad - self._prev_angle) / (t_angle - self._prev_t)
         lim = protocol.WRIST_VELOCITY_LIMIT_RAD_S
@@ -135,6 +132,9 @@ class PDController:
       )
     if t_angle is not None and not math.isfinite(t_angle):
       raise ValueError(f"t_angle={t_angle} must be finite or None")
+    self._calls += 1
+    if t_angle is None:  # each call a new sample, dt after the last
+      t_angle = self._calls * self.dt
     target = min(max(target_rad, -self.limit_rad), self.limit_rad)
     error = target - angle_rad
     integral = self.integral_rad
